@@ -30,7 +30,10 @@ const POLL: Duration = Duration::from_millis(5);
 
 async fn home<S: Stepper>(s: &mut S, clock: &Clock) {
     s.home().await.expect("home accepted");
-    let st = s.wait_until_idle(clock, POLL).await.expect("homing finishes");
+    let st = s
+        .wait_until_idle(clock, POLL)
+        .await
+        .expect("homing finishes");
     assert!(st.homed, "homed after the homing cycle: {st:?}");
     assert!(st.position_mm.abs() < 0.01, "at x = 0 after homing: {st:?}");
 }
@@ -41,7 +44,11 @@ pub async fn stepper_refuses_moves_before_homing<S: Stepper>(mut f: Fixture<S>) 
     let before = s.status().await.unwrap();
     assert!(!before.homed, "a fresh axis is not homed");
     let e = s.move_to(10.0, 10.0).await.unwrap_err();
-    assert_eq!(stepper::Error::kind(&e), stepper::ErrorKind::NotHomed, "{e}");
+    assert_eq!(
+        stepper::Error::kind(&e),
+        stepper::ErrorKind::NotHomed,
+        "{e}"
+    );
     f.clock.sleep(Duration::from_millis(100)).await;
     let after = s.status().await.unwrap();
     assert_eq!(after.position_mm, before.position_mm, "the axis moved");
@@ -104,12 +111,18 @@ pub async fn stepper_feedhold_and_flush_stop_motion<S: Stepper>(mut f: Fixture<S
     let held = s.status().await.unwrap();
     assert_eq!(held.state, stepper::MachineState::Hold, "{held:?}");
     assert!(held.velocity_mm_s.abs() < 1e-6, "stopped in hold: {held:?}");
-    assert!(held.position_mm > 1.0 && held.position_mm < target - 1.0, "{held:?}");
+    assert!(
+        held.position_mm > 1.0 && held.position_mm < target - 1.0,
+        "{held:?}"
+    );
     s.flush_queue().await.unwrap();
     let idle = s.wait_until_idle(&f.clock, POLL).await.unwrap();
     f.clock.sleep(Duration::from_millis(300)).await;
     let later = s.status().await.unwrap();
-    assert!((later.position_mm - held.position_mm).abs() < 0.01, "{idle:?} {later:?}");
+    assert!(
+        (later.position_mm - held.position_mm).abs() < 0.01,
+        "{idle:?} {later:?}"
+    );
     assert!(later.state.is_idle(), "{later:?}");
     assert!(later.homed, "a flush keeps the position known");
 }
@@ -141,7 +154,10 @@ pub async fn stepper_emergency_stop_halts<S: Stepper>(mut f: Fixture<S>) {
     f.clock.sleep(Duration::from_millis(300)).await;
     let b = s.status().await.unwrap();
     assert!(a.position_mm < target - 1.0, "{a:?}");
-    assert!((a.position_mm - b.position_mm).abs() < 1e-6, "still moving: {a:?} {b:?}");
+    assert!(
+        (a.position_mm - b.position_mm).abs() < 1e-6,
+        "still moving: {a:?} {b:?}"
+    );
 }
 
 fn piezo_kind<E: piezo::Error>(e: &E) -> piezo::ErrorKind {
@@ -205,9 +221,16 @@ pub async fn piezo_ramp_respects_slew<P: PiezoOutput>(mut f: Fixture<P>) {
     let took = (f.clock.now() - t0).as_secs_f64();
     assert_eq!(p.last_written(), target);
     let min = target.left_v / lim.slew_v_per_s;
-    assert!(took >= min, "ramp took {took} s, slew allows no less than {min} s");
+    assert!(
+        took >= min,
+        "ramp took {took} s, slew allows no less than {min} s"
+    );
     let out_of_range = PiezoVolts::both(lim.max_v * 2.0);
-    assert!(p.ramp_to(out_of_range, &f.clock, Duration::from_millis(5)).await.is_err());
+    assert!(
+        p.ramp_to(out_of_range, &f.clock, Duration::from_millis(5))
+            .await
+            .is_err()
+    );
     assert_eq!(p.last_written(), target, "a refused ramp moved the output");
 }
 
@@ -215,14 +238,22 @@ pub async fn piezo_ramp_respects_slew<P: PiezoOutput>(mut f: Fixture<P>) {
 pub async fn piezo_safe_state_ignores_slew<P: PiezoOutput>(mut f: Fixture<P>) {
     let p = &mut f.device;
     let lim = p.limits();
-    p.ramp_to(PiezoVolts::both(0.5 * lim.max_v), &f.clock, Duration::from_millis(5))
-        .await
-        .unwrap();
+    p.ramp_to(
+        PiezoVolts::both(0.5 * lim.max_v),
+        &f.clock,
+        Duration::from_millis(5),
+    )
+    .await
+    .unwrap();
     p.write_safe().await.unwrap();
     assert_eq!(p.last_written(), PiezoVolts::SAFE);
-    p.ramp_to(PiezoVolts::both(0.2 * lim.max_v), &f.clock, Duration::from_millis(5))
-        .await
-        .unwrap();
+    p.ramp_to(
+        PiezoVolts::both(0.2 * lim.max_v),
+        &f.clock,
+        Duration::from_millis(5),
+    )
+    .await
+    .unwrap();
     p.emergency_safe();
     assert_eq!(p.last_written(), PiezoVolts::SAFE);
 }
@@ -230,7 +261,11 @@ pub async fn piezo_safe_state_ignores_slew<P: PiezoOutput>(mut f: Fixture<P>) {
 /// Reading before `start` is an error of kind `NotStarted`.
 pub async fn bridge_read_before_start_fails<B: BridgeInput>(mut f: Fixture<B>) {
     let e = f.device.read_block().await.unwrap_err();
-    assert_eq!(bridge::Error::kind(&e), bridge::ErrorKind::NotStarted, "{e}");
+    assert_eq!(
+        bridge::Error::kind(&e),
+        bridge::ErrorKind::NotStarted,
+        "{e}"
+    );
 }
 
 /// Blocks are numbered, contiguous, at the configured rate, and delivered
@@ -245,11 +280,21 @@ pub async fn bridge_blocks_are_contiguous<B: BridgeInput>(mut f: Fixture<B>) {
         assert_eq!(blk.seq, k);
         assert_eq!(blk.lost_samples, 0);
         assert!(!blk.samples_uv.is_empty());
-        assert!((blk.dt_s - dt).abs() < 1e-12 * dt.max(1.0), "dt {}", blk.dt_s);
-        assert!(blk.t_end_s() <= f.clock.now_s() + 1e-9, "block from the future");
+        assert!(
+            (blk.dt_s - dt).abs() < 1e-12 * dt.max(1.0),
+            "dt {}",
+            blk.dt_s
+        );
+        assert!(
+            blk.t_end_s() <= f.clock.now_s() + 1e-9,
+            "block from the future"
+        );
         assert!(blk.samples_uv.iter().flatten().all(|v| v.is_finite()));
         if let Some(p) = &prev {
-            assert!((blk.t0_s - p.t_end_s()).abs() < 1e-6 * dt, "gap between blocks");
+            assert!(
+                (blk.t0_s - p.t_end_s()).abs() < 1e-6 * dt,
+                "gap between blocks"
+            );
         }
         prev = Some(blk);
     }

@@ -250,7 +250,12 @@ mod tests {
 
     #[test]
     fn range_is_checked_on_both_channels() {
-        let ok = LIMITS.check(PiezoVolts::SAFE, None, PiezoVolts::both(10.0), Duration::ZERO);
+        let ok = LIMITS.check(
+            PiezoVolts::SAFE,
+            None,
+            PiezoVolts::both(10.0),
+            Duration::ZERO,
+        );
         assert!(ok.is_ok());
         let e = LIMITS
             .check(
@@ -263,13 +268,33 @@ mod tests {
                 Duration::ZERO,
             )
             .unwrap_err();
-        assert!(matches!(e, WriteRejection::Range { channel: "right", .. }));
-        assert!(LIMITS
-            .check(PiezoVolts::SAFE, None, PiezoVolts::both(-0.1), Duration::ZERO)
-            .is_err());
-        assert!(LIMITS
-            .check(PiezoVolts::SAFE, None, PiezoVolts::both(f64::NAN), Duration::ZERO)
-            .is_err());
+        assert!(matches!(
+            e,
+            WriteRejection::Range {
+                channel: "right",
+                ..
+            }
+        ));
+        assert!(
+            LIMITS
+                .check(
+                    PiezoVolts::SAFE,
+                    None,
+                    PiezoVolts::both(-0.1),
+                    Duration::ZERO
+                )
+                .is_err()
+        );
+        assert!(
+            LIMITS
+                .check(
+                    PiezoVolts::SAFE,
+                    None,
+                    PiezoVolts::both(f64::NAN),
+                    Duration::ZERO
+                )
+                .is_err()
+        );
     }
 
     #[test]
@@ -277,7 +302,11 @@ mod tests {
         let t0 = Duration::from_secs(1);
         // 50 V/s for 0.1 s allows 5 V.
         let at = t0 + Duration::from_millis(100);
-        assert!(LIMITS.check(PiezoVolts::SAFE, Some(t0), PiezoVolts::both(5.0), at).is_ok());
+        assert!(
+            LIMITS
+                .check(PiezoVolts::SAFE, Some(t0), PiezoVolts::both(5.0), at)
+                .is_ok()
+        );
         let e = LIMITS
             .check(PiezoVolts::SAFE, Some(t0), PiezoVolts::both(5.1), at)
             .unwrap_err();

@@ -38,8 +38,10 @@ pub trait Platform: ErrorType + Send {
     ///
     /// # Errors
     /// [`ErrorKind::OutOfRange`] for a non-positive or non-finite thickness.
-    fn prepare_layer(&mut self, layer_um: f64)
-    -> impl Future<Output = Result<(), Self::Error>> + Send;
+    fn prepare_layer(
+        &mut self,
+        layer_um: f64,
+    ) -> impl Future<Output = Result<(), Self::Error>> + Send;
 }
 
 /// Pistons that something outside this daemon positions (the print

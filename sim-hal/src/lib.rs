@@ -16,11 +16,11 @@ pub mod powder;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
+use hal::Clock;
 use hal::bridge::{self, BRIDGES, BridgeBlock, BridgeInput, SampleRate};
 use hal::piezo::{self, PiezoLimits, PiezoOutput, PiezoVolts, WriteRejection};
 use hal::platform::{self, Platform};
 use hal::stepper::{self, AxisLimits, MachineState, MoveRejection, Stepper, StepperStatus};
-use hal::Clock;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
@@ -243,7 +243,11 @@ impl SimMachine {
         let clock = Clock::scaled(params.time_scale);
         let fs = spec.piezo.max_v;
         let plant = Plant {
-            motion: Motion::new(params.start_x_mm, params.accel_mm_s2, params.homing_feed_mm_s),
+            motion: Motion::new(
+                params.start_x_mm,
+                params.accel_mm_s2,
+                params.homing_feed_mm_s,
+            ),
             left: PreisachPlant::new(
                 spec.stroke_left_um,
                 params.hysteretic_fraction,
@@ -421,7 +425,10 @@ impl PiezoOutput for SimPiezo {
     async fn write(&mut self, volts: PiezoVolts) -> Result<(), SimError> {
         let now = self.shared.clock.now();
         let mut p = self.shared.plant();
-        self.shared.spec.piezo.check(p.volts, p.volts_at, volts, now)?;
+        self.shared
+            .spec
+            .piezo
+            .check(p.volts, p.volts_at, volts, now)?;
         p.apply_volts(volts, now);
         Ok(())
     }
@@ -472,7 +479,10 @@ impl BridgeInput for SimBridges {
         let block_s = n as f64 * dt;
         let mut seq = seq;
         let t_end = start + (seq + 1) as f64 * block_s;
-        self.shared.clock.sleep_until(Duration::from_secs_f64(t_end)).await;
+        self.shared
+            .clock
+            .sleep_until(Duration::from_secs_f64(t_end))
+            .await;
         // A reader that fell further behind than the buffer loses the
         // oldest blocks, and is told so.
         let now = self.shared.now();
@@ -495,7 +505,9 @@ impl BridgeInput for SimBridges {
             let t = t0 + i as f64 * dt;
             let (x, v) = p.motion.sample(t);
             let load = params.powder.load(x, v, layer, gap_left, gap_right);
-            let mut uv = params.flexure.bridges_uv(load.fx_n, load.fz_n, load.position);
+            let mut uv = params
+                .flexure
+                .bridges_uv(load.fx_n, load.fz_n, load.position);
             for (k, s) in uv.iter_mut().enumerate() {
                 *s += params.offsets_uv[k] + noise.sample(&mut self.rng);
             }

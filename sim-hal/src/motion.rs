@@ -97,7 +97,7 @@ impl Segment {
         };
         let v = if t >= self.t_end { 0.0 } else { v };
         // The profile ends exactly on the target; avoid rounding drift there.
-        let x = if tau >= self.t_acc + self.t_cruise + self.t_dec {
+        let x = if tau >= self.t_acc + self.t_cruise + self.t_dec - 1e-12 {
             self.target
         } else {
             self.x0 + self.dir * s

@@ -117,7 +117,8 @@ impl PowderBed {
         let build_len_m = (self.build_end_mm - self.build_start_mm) * 1e-3;
         let supply_len = (self.supply_end_mm - self.supply_start_mm).max(1e-9);
         let dosed = rho_b * self.dose_factor * layer_um * 1e-6 * build_len_m;
-        let collected = dosed * overlap(x_mm, self.supply_start_mm, self.supply_end_mm) / supply_len;
+        let collected =
+            dosed * overlap(x_mm, self.supply_start_mm, self.supply_end_mm) / supply_len;
         let laid = rho_b
             * gap_um.max(0.0)
             * 1e-6
@@ -184,7 +185,10 @@ mod tests {
             assert_eq!(bed.load(x, 100.0, 50.0, 50.0, 50.0), BladeLoad::default());
         }
         assert_eq!(bed.load(150.0, 0.0, 50.0, 50.0, 50.0), BladeLoad::default());
-        assert_eq!(bed.load(150.0, -100.0, 50.0, 50.0, 50.0), BladeLoad::default());
+        assert_eq!(
+            bed.load(150.0, -100.0, 50.0, 50.0, 50.0),
+            BladeLoad::default()
+        );
     }
 
     #[test]
@@ -210,9 +214,13 @@ mod tests {
         let area = m / 2215.0;
         let t = 43f64.to_radians();
         let kp = (1.0 + t.sin()) / (1.0 - t.sin());
-        let expected = (0.5 * kp * 2215.0 * 9.81 * 2.0 * area * t.tan() + 0.6 * m * 9.81) * 0.06 * 1.002;
+        let expected =
+            (0.5 * kp * 2215.0 * 9.81 * 2.0 * area * t.tan() + 0.6 * m * 9.81) * 0.06 * 1.002;
         let got = bed.load(105.0, 1.0, 50.0, 50.0, 50.0).fx_n;
-        assert!((got - expected).abs() < 1e-12 * expected, "{got} vs {expected}");
+        assert!(
+            (got - expected).abs() < 1e-12 * expected,
+            "{got} vs {expected}"
+        );
         assert!(got > 0.03 && got < 0.2, "tens of mN: {got}");
     }
 

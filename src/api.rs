@@ -1,0 +1,165 @@
+//! The REST API: routes, the error type every handler returns, and the
+//! shared state.
+
+use std::sync::Arc;
+
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{Path, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde_json::json;
+
+use crate::config::Config;
+use crate::device::{DeviceHandle, MachineStatus, StartError};
+use crate::recoat::RecoatRequest;
+use crate::runs::{RunRecord, RunStore};
+
+/// What every handler can reach.
+#[derive(Clone)]
+pub struct AppState {
+    /// The device task.
+    pub device: DeviceHandle,
+    /// The run records.
+    pub runs: Arc<RunStore>,
+    /// The validated configuration.
+    pub config: Arc<Config>,
+}
+
+/// An API error: a status and a message for a person.
+#[derive(Debug)]
+pub struct ApiError {
+    status: StatusCode,
+    message: String,
+    field: Option<&'static str>,
+}
+
+impl ApiError {
+    fn new(status: StatusCode, message: impl Into<String>) -> Self {
+        Self {
+            status,
+            message: message.into(),
+            field: None,
+        }
+    }
+
+    fn not_found(what: impl std::fmt::Display) -> Self {
+        Self::new(StatusCode::NOT_FOUND, format!("{what} not found"))
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        if self.status.is_server_error() {
+            tracing::error!(status = %self.status, "{}", self.message);
+        } else {
+            tracing::info!(status = %self.status, "{}", self.message);
+        }
+        let mut body = json!({ "error": self.message });
+        if let Some(f) = self.field {
+            body["field"] = json!(f);
+        }
+        (self.status, Json(body)).into_response()
+    }
+}
+
+impl From<JsonRejection> for ApiError {
+    fn from(r: JsonRejection) -> Self {
+        Self::new(
+            r.status(),
+            format!("invalid request body: {}", r.body_text()),
+        )
+    }
+}
+
+impl From<StartError> for ApiError {
+    fn from(e: StartError) -> Self {
+        let status = match e {
+            StartError::Busy(_) => StatusCode::CONFLICT,
+            StartError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            StartError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+        };
+        Self::new(status, e.to_string())
+    }
+}
+
+/// The whole API.
+pub fn app(state: AppState) -> Router {
+    Router::new()
+        .route("/api/v1/status", get(status))
+        .route("/api/v1/recoats", post(start_recoat))
+        .route("/api/v1/recoats/{id}", get(get_recoat))
+        .route("/api/v1/recoats/{id}/trace", get(get_trace))
+        .route("/api/v1/stop", post(stop))
+        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
+        .with_state(state)
+}
+
+async fn status(State(s): State<AppState>) -> Json<MachineStatus> {
+    Json(s.device.status())
+}
+
+async fn start_recoat(
+    State(s): State<AppState>,
+    body: Result<Json<RecoatRequest>, JsonRejection>,
+) -> Result<Response, ApiError> {
+    let Json(req) = body?;
+    let params = req.validate(&s.config).map_err(|e| ApiError {
+        status: StatusCode::UNPROCESSABLE_ENTITY,
+        message: e.to_string(),
+        field: Some(e.field),
+    })?;
+    let id = s.device.recoat(params).await?;
+    let location = format!("/api/v1/recoats/{id}");
+    let body = json!({ "id": id, "state": "queued", "location": location });
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, location)],
+        Json(body),
+    )
+        .into_response())
+}
+
+fn run_id(raw: &str) -> Result<u64, ApiError> {
+    raw.parse()
+        .map_err(|_| ApiError::not_found(format_args!("recoat {raw:?}")))
+}
+
+async fn get_recoat(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Json<RunRecord>, ApiError> {
+    let id = run_id(&raw)?;
+    s.runs
+        .get(id)
+        .map(Json)
+        .ok_or_else(|| ApiError::not_found(format_args!("recoat {id}")))
+}
+
+async fn get_trace(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = run_id(&raw)?;
+    if s.runs.get(id).is_none() {
+        return Err(ApiError::not_found(format_args!("recoat {id}")));
+    }
+    match tokio::fs::read(s.runs.trace_path(id)).await {
+        Ok(bytes) => {
+            Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], bytes).into_response())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(
+            format_args!("trace of recoat {id} (recording has not started)"),
+        )),
+        Err(e) => Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("cannot read the trace of recoat {id}: {e}"),
+        )),
+    }
+}
+
+async fn stop(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
+    let aborted = s.device.stop().await?;
+    Ok(Json(json!({ "stopped": true, "aborted_run": aborted })))
+}

@@ -1,0 +1,651 @@
+//! The daemon's configuration: one TOML file, validated as a whole at start.
+//!
+//! Every key has a default, so a file only needs what differs; unknown keys
+//! are errors (a misspelt key must not silently fall back to a default).
+
+use std::net::IpAddr;
+use std::path::{Path, PathBuf};
+
+use hal::bridge::SampleRate;
+use hal::piezo::PiezoLimits;
+use hal::stepper::AxisLimits;
+use serde::Deserialize;
+use sim_hal::{MachineSpec, SimParams};
+
+/// Why a configuration could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML for this schema.
+    #[error("config file {path}: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// What the parser said, with the line and key.
+        message: String,
+    },
+    /// A value outside its allowed range.
+    #[error("config key `{key}` = {value}: {allowed}")]
+    Invalid {
+        /// Dotted key, e.g. `axis.max_velocity_mm_s`.
+        key: &'static str,
+        /// The value found.
+        value: String,
+        /// What is allowed.
+        allowed: String,
+    },
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// HTTP server and data storage.
+    pub daemon: DaemonConfig,
+    /// Which machine to drive.
+    pub machine: MachineConfig,
+    /// The horizontal axis.
+    pub axis: AxisConfig,
+    /// The blade piezos.
+    pub piezo: PiezoConfig,
+    /// The strain-gauge bridges.
+    pub bridges: BridgeConfig,
+    /// Bridge-to-force calibration.
+    pub calibration: CalibrationConfig,
+    /// Recoat cycle settings and limits.
+    pub recoat: RecoatConfig,
+    /// TinyG serial line (hardware backend).
+    pub tinyg: Option<TinygConfig>,
+    /// DAQ channel names (hardware backend).
+    pub daq: Option<DaqConfig>,
+    /// The simulated machine (sim backend).
+    pub sim: SimParams,
+}
+
+/// HTTP server and data storage.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DaemonConfig {
+    /// Address to listen on.
+    pub listen: IpAddr,
+    /// TCP port; 0 picks a free one.
+    pub port: u16,
+    /// Where runs and traces are stored (relative to the working directory).
+    pub data_dir: PathBuf,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        Self {
+            listen: IpAddr::from([127, 0, 0, 1]),
+            port: 8470,
+            data_dir: PathBuf::from("data"),
+        }
+    }
+}
+
+/// Which machine backs the devices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// The simulated machine.
+    #[default]
+    Sim,
+    /// The HAMR recoater's TinyG and NI DAQ.
+    Hardware,
+}
+
+/// Which machine to drive.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MachineConfig {
+    /// `sim` or `hardware`.
+    pub backend: Backend,
+}
+
+/// The horizontal axis.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AxisConfig {
+    /// Length of a recoat pass from home, mm.
+    pub travel_mm: f64,
+    /// Lower soft limit, mm.
+    pub soft_min_mm: f64,
+    /// Upper soft limit, mm.
+    pub soft_max_mm: f64,
+    /// Fastest allowed feed, mm/s.
+    pub max_velocity_mm_s: f64,
+}
+
+impl Default for AxisConfig {
+    fn default() -> Self {
+        Self {
+            travel_mm: 310.0,
+            soft_min_mm: 0.0,
+            soft_max_mm: 320.0,
+            max_velocity_mm_s: 150.0,
+        }
+    }
+}
+
+/// The blade piezos and their amplifier.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PiezoConfig {
+    /// Amplifier gain, V at the stack per V at the DAQ.
+    pub amplifier_gain: f64,
+    /// Largest rate of change of a DAQ output, V/s.
+    pub slew_v_per_s: f64,
+    /// Measured left stroke at full scale, µm.
+    pub stroke_left_um: f64,
+    /// Measured right stroke at full scale, µm.
+    pub stroke_right_um: f64,
+    /// Left transfer function on rising voltage, µm per V at the stack.
+    pub rise_left_um_per_v: f64,
+    /// Right transfer function on rising voltage, µm per V at the stack.
+    pub rise_right_um_per_v: f64,
+}
+
+impl Default for PiezoConfig {
+    fn default() -> Self {
+        Self {
+            amplifier_gain: 15.0,
+            slew_v_per_s: 50.0,
+            stroke_left_um: 63.8,
+            stroke_right_um: 72.5,
+            rise_left_um_per_v: 0.4545,
+            rise_right_um_per_v: 0.5102,
+        }
+    }
+}
+
+/// The strain-gauge bridges.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BridgeConfig {
+    /// N in 50 kS/s ÷ N.
+    pub sample_rate_divisor: u8,
+    /// Block-averaging factor of the recorded trace.
+    pub decimation: usize,
+}
+
+impl Default for BridgeConfig {
+    fn default() -> Self {
+        Self {
+            sample_rate_divisor: 1,
+            decimation: 50,
+        }
+    }
+}
+
+/// Combined bridge sensitivities (sum of both flexures).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrationConfig {
+    /// Sum of the two normal bridges, µV per N of downward load.
+    pub normal_uv_per_n: f64,
+    /// Sum of the two shear bridges, µV per N of shear load.
+    pub shear_uv_per_n: f64,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        Self {
+            normal_uv_per_n: -32.7,
+            shear_uv_per_n: 20.9,
+        }
+    }
+}
+
+/// Recoat cycle settings and the limits of its parameters.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecoatConfig {
+    /// Thinnest layer accepted, µm.
+    pub layer_min_um: f64,
+    /// Thickest layer accepted, µm.
+    pub layer_max_um: f64,
+    /// Blade-mount height for a pass unless the request sets one, µm down.
+    pub blade_height_um: f64,
+    /// Length of the tare measurement before each pass, s.
+    pub tare_s: f64,
+}
+
+impl Default for RecoatConfig {
+    fn default() -> Self {
+        Self {
+            layer_min_um: 20.0,
+            layer_max_um: 200.0,
+            blade_height_um: 30.0,
+            tare_s: 0.2,
+        }
+    }
+}
+
+/// The TinyG serial line.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TinygConfig {
+    /// Serial device path.
+    pub port: String,
+    /// Baud rate.
+    #[serde(default = "default_baud")]
+    pub baud: u32,
+}
+
+fn default_baud() -> u32 {
+    115_200
+}
+
+/// DAQ channel names.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DaqConfig {
+    /// Analog output of the left piezo amplifier.
+    pub piezo_left: String,
+    /// Analog output of the right piezo amplifier.
+    pub piezo_right: String,
+    /// Bridge input channels in bridge order.
+    pub bridges: String,
+}
+
+fn check(key: &'static str, value: f64, ok: bool, allowed: &str) -> Result<(), ConfigError> {
+    if ok && value.is_finite() {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid {
+            key,
+            value: value.to_string(),
+            allowed: allowed.to_string(),
+        })
+    }
+}
+
+impl Config {
+    /// Reads and validates a configuration file.
+    ///
+    /// # Errors
+    /// [`ConfigError`] naming the file, or the key and its allowed range.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let config: Config = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks every value against its allowed range.
+    ///
+    /// # Errors
+    /// The first key found out of range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let a = &self.axis;
+        check(
+            "axis.soft_min_mm",
+            a.soft_min_mm,
+            a.soft_min_mm >= 0.0,
+            "must be >= 0 mm",
+        )?;
+        check(
+            "axis.soft_max_mm",
+            a.soft_max_mm,
+            a.soft_max_mm > a.soft_min_mm && a.soft_max_mm <= 1000.0,
+            &format!(
+                "must be > axis.soft_min_mm ({}) and <= 1000 mm",
+                a.soft_min_mm
+            ),
+        )?;
+        check(
+            "axis.travel_mm",
+            a.travel_mm,
+            a.travel_mm > a.soft_min_mm && a.travel_mm <= a.soft_max_mm,
+            &format!(
+                "must be in {} < travel <= {} mm (the soft limits)",
+                a.soft_min_mm, a.soft_max_mm
+            ),
+        )?;
+        check(
+            "axis.max_velocity_mm_s",
+            a.max_velocity_mm_s,
+            a.max_velocity_mm_s > 0.0 && a.max_velocity_mm_s <= 150.0,
+            "must be in 0 < v <= 150 mm/s",
+        )?;
+        let p = &self.piezo;
+        check(
+            "piezo.amplifier_gain",
+            p.amplifier_gain,
+            p.amplifier_gain > 0.0 && p.amplifier_gain <= 50.0,
+            "must be in 0 < gain <= 50 V/V",
+        )?;
+        check(
+            "piezo.slew_v_per_s",
+            p.slew_v_per_s,
+            p.slew_v_per_s > 0.0 && p.slew_v_per_s <= 10_000.0,
+            "must be in 0 < slew <= 10000 V/s",
+        )?;
+        for (key, v) in [
+            ("piezo.stroke_left_um", p.stroke_left_um),
+            ("piezo.stroke_right_um", p.stroke_right_um),
+        ] {
+            check(
+                key,
+                v,
+                v > 0.0 && v <= 500.0,
+                "must be in 0 < stroke <= 500 µm",
+            )?;
+        }
+        for (key, v) in [
+            ("piezo.rise_left_um_per_v", p.rise_left_um_per_v),
+            ("piezo.rise_right_um_per_v", p.rise_right_um_per_v),
+        ] {
+            check(key, v, v > 0.0 && v <= 10.0, "must be in 0 < tf <= 10 µm/V")?;
+        }
+        let b = &self.bridges;
+        check(
+            "bridges.sample_rate_divisor",
+            f64::from(b.sample_rate_divisor),
+            SampleRate::from_divisor(b.sample_rate_divisor).is_some(),
+            "must be an integer in 1..=31 (50 kS/s ÷ N)",
+        )?;
+        check(
+            "bridges.decimation",
+            b.decimation as f64,
+            (1..=100_000).contains(&b.decimation),
+            "must be an integer in 1..=100000",
+        )?;
+        let c = &self.calibration;
+        for (key, v) in [
+            ("calibration.normal_uv_per_n", c.normal_uv_per_n),
+            ("calibration.shear_uv_per_n", c.shear_uv_per_n),
+        ] {
+            check(
+                key,
+                v,
+                v.abs() >= 1e-3 && v.abs() <= 1e6,
+                "must be non-zero, |tf| in 0.001..=1e6 µV/N",
+            )?;
+        }
+        let r = &self.recoat;
+        check(
+            "recoat.layer_min_um",
+            r.layer_min_um,
+            r.layer_min_um > 0.0,
+            "must be > 0 µm",
+        )?;
+        check(
+            "recoat.layer_max_um",
+            r.layer_max_um,
+            r.layer_max_um >= r.layer_min_um && r.layer_max_um <= 1000.0,
+            &format!(
+                "must be in recoat.layer_min_um ({}) ..= 1000 µm",
+                r.layer_min_um
+            ),
+        )?;
+        let reach = self.max_blade_height_um();
+        check(
+            "recoat.blade_height_um",
+            r.blade_height_um,
+            r.blade_height_um >= 0.0 && r.blade_height_um <= reach,
+            &format!("must be in 0..={reach:.1} µm (what both piezos reach at full scale)"),
+        )?;
+        check(
+            "recoat.tare_s",
+            r.tare_s,
+            r.tare_s > 0.0 && r.tare_s <= 10.0,
+            "must be in 0 < t <= 10 s",
+        )?;
+        match self.machine.backend {
+            Backend::Sim => self.validate_sim()?,
+            Backend::Hardware => {
+                if self.tinyg.is_none() {
+                    return Err(ConfigError::Invalid {
+                        key: "tinyg",
+                        value: "missing".into(),
+                        allowed: "the hardware backend needs a [tinyg] section with `port`".into(),
+                    });
+                }
+                if self.daq.is_none() {
+                    return Err(ConfigError::Invalid {
+                        key: "daq",
+                        value: "missing".into(),
+                        allowed: "the hardware backend needs a [daq] section".into(),
+                    });
+                }
+            }
+        }
+        if let Some(t) = &self.tinyg {
+            check(
+                "tinyg.baud",
+                f64::from(t.baud),
+                [9600, 19200, 38400, 57600, 115_200, 230_400].contains(&t.baud),
+                "must be one of 9600, 19200, 38400, 57600, 115200, 230400",
+            )?;
+        }
+        Ok(())
+    }
+
+    fn validate_sim(&self) -> Result<(), ConfigError> {
+        let s = &self.sim;
+        check(
+            "sim.time_scale",
+            s.time_scale,
+            s.time_scale > 0.0 && s.time_scale <= 1000.0,
+            "must be in 0 < scale <= 1000",
+        )?;
+        check(
+            "sim.start_x_mm",
+            s.start_x_mm,
+            s.start_x_mm >= self.axis.soft_min_mm && s.start_x_mm <= self.axis.soft_max_mm,
+            "must lie within the axis soft limits",
+        )?;
+        check(
+            "sim.accel_mm_s2",
+            s.accel_mm_s2,
+            s.accel_mm_s2 > 0.0 && s.accel_mm_s2 <= 100_000.0,
+            "must be in 0 < a <= 100000 mm/s²",
+        )?;
+        check(
+            "sim.homing_feed_mm_s",
+            s.homing_feed_mm_s,
+            s.homing_feed_mm_s > 0.0 && s.homing_feed_mm_s <= self.axis.max_velocity_mm_s,
+            "must be in 0 < v <= axis.max_velocity_mm_s",
+        )?;
+        check(
+            "sim.hysteretic_fraction",
+            s.hysteretic_fraction,
+            (0.0..=1.0).contains(&s.hysteretic_fraction),
+            "must be in 0..=1",
+        )?;
+        check(
+            "sim.preisach_grid",
+            s.preisach_grid as f64,
+            (1..=200).contains(&s.preisach_grid),
+            "must be an integer in 1..=200",
+        )?;
+        check(
+            "sim.block_samples",
+            s.block_samples as f64,
+            (1..=100_000).contains(&s.block_samples),
+            "must be an integer in 1..=100000",
+        )?;
+        check(
+            "sim.noise_uv",
+            s.noise_uv,
+            s.noise_uv >= 0.0 && s.noise_uv <= 1000.0,
+            "must be in 0..=1000 µV",
+        )?;
+        check(
+            "sim.buffer_s",
+            s.buffer_s,
+            s.buffer_s > 0.0 && s.buffer_s <= 600.0,
+            "must be in 0 < t <= 600 s",
+        )?;
+        for v in s.offsets_uv {
+            check(
+                "sim.offsets_uv",
+                v,
+                v.abs() <= 1e5,
+                "each must be within ±100000 µV",
+            )?;
+        }
+        let w = &s.powder;
+        check(
+            "sim.powder",
+            w.overflow_mm,
+            w.supply_start_mm < w.supply_end_mm
+                && w.supply_end_mm <= w.build_start_mm
+                && w.build_start_mm < w.build_end_mm
+                && w.build_end_mm <= w.overflow_mm,
+            "needs supply_start_mm < supply_end_mm <= build_start_mm < build_end_mm <= overflow_mm",
+        )?;
+        check(
+            "sim.powder.blade_length_mm",
+            w.blade_length_mm,
+            w.blade_length_mm > 0.0,
+            "must be > 0 mm",
+        )?;
+        check(
+            "sim.powder.density_kg_m3",
+            w.density_kg_m3,
+            w.density_kg_m3 > 0.0,
+            "must be > 0 kg/m³",
+        )?;
+        check(
+            "sim.powder.packing_fraction",
+            w.packing_fraction,
+            w.packing_fraction > 0.0 && w.packing_fraction < 0.75,
+            "must be in 0 < φ < 0.75",
+        )?;
+        check(
+            "sim.powder.repose_deg",
+            w.repose_deg,
+            w.repose_deg > 0.0 && w.repose_deg < 90.0,
+            "must be in 0 < θ < 90°",
+        )?;
+        check(
+            "sim.powder.dose_factor",
+            w.dose_factor,
+            w.dose_factor >= 0.0 && w.dose_factor <= 10.0,
+            "must be in 0..=10",
+        )?;
+        Ok(())
+    }
+
+    /// The highest blade-mount height both piezos reach with the rising
+    /// transfer functions at 10 V, µm.
+    pub fn max_blade_height_um(&self) -> f64 {
+        let p = &self.piezo;
+        let full = 10.0 * p.amplifier_gain;
+        (p.rise_left_um_per_v * full).min(p.rise_right_um_per_v * full)
+    }
+
+    /// The axis limits drivers enforce.
+    pub fn axis_limits(&self) -> AxisLimits {
+        AxisLimits {
+            min_mm: self.axis.soft_min_mm,
+            max_mm: self.axis.soft_max_mm,
+            max_feed_mm_s: self.axis.max_velocity_mm_s,
+        }
+    }
+
+    /// The piezo output limits drivers enforce.
+    pub fn piezo_limits(&self) -> PiezoLimits {
+        PiezoLimits {
+            min_v: 0.0,
+            max_v: 10.0,
+            slew_v_per_s: self.piezo.slew_v_per_s,
+            amplifier_gain: self.piezo.amplifier_gain,
+        }
+    }
+
+    /// The bridge sample rate.
+    pub fn sample_rate(&self) -> SampleRate {
+        SampleRate::from_divisor(self.bridges.sample_rate_divisor).expect("validated divisor")
+    }
+
+    /// Machine facts for the simulated machine.
+    pub fn machine_spec(&self) -> MachineSpec {
+        MachineSpec {
+            axis: self.axis_limits(),
+            piezo: self.piezo_limits(),
+            sample_rate: self.sample_rate(),
+            stroke_left_um: self.piezo.stroke_left_um,
+            stroke_right_um: self.piezo.stroke_right_um,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Config, ConfigError> {
+        let c: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: "test.toml".into(),
+            message: e.to_string(),
+        })?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    #[test]
+    fn shipped_configs_are_valid() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let d = Config::load(&root.join("config/default.toml")).unwrap();
+        assert_eq!(d.machine.backend, Backend::Sim);
+        let h = Config::load(&root.join("config/hamr.toml")).unwrap();
+        assert_eq!(h.machine.backend, Backend::Hardware);
+        assert_eq!(h.tinyg.unwrap().baud, 115_200);
+        assert_eq!(h.axis.travel_mm, 310.0);
+    }
+
+    #[test]
+    fn out_of_range_values_name_the_key_and_range() {
+        let e = parse("[axis]\nmax_velocity_mm_s = 200\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("axis.max_velocity_mm_s") && e.contains("150"),
+            "{e}"
+        );
+        let e = parse("[bridges]\nsample_rate_divisor = 32\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("bridges.sample_rate_divisor") && e.contains("1..=31"),
+            "{e}"
+        );
+        let e = parse("[axis]\ntravel_mm = 400\n").unwrap_err().to_string();
+        assert!(e.contains("axis.travel_mm"), "{e}");
+        let e = parse("[recoat]\nblade_height_um = 90\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("recoat.blade_height_um"), "{e}");
+        let e = parse("[machine]\nbackend = \"hardware\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("tinyg"), "{e}");
+    }
+
+    #[test]
+    fn unknown_keys_and_wrong_types_are_refused() {
+        let e = parse("[axis]\ntravel = 300\n").unwrap_err().to_string();
+        assert!(e.contains("travel"), "{e}");
+        let e = parse("[piezo]\nslew_v_per_s = \"fast\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("slew_v_per_s"), "{e}");
+    }
+}

@@ -1,0 +1,797 @@
+//! The device task: the one owner of the machine's devices.
+//!
+//! Everything else talks to it over a command channel and reads its state
+//! from a watch channel. It runs one recoat cycle at a time and brings the
+//! machine to the safe state (0 V on both piezos, blade up; axis stopped and
+//! held) on every stop, fault and shutdown; [`Devices`] does the same from
+//! `Drop`, so a panic ends there too.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use hal::Clock;
+use hal::bridge::{BridgeBlock, BridgeInput, BridgeSample, Decimator, Tare};
+use hal::piezo::{PiezoOutput, PiezoVolts};
+use hal::platform::Platform;
+use hal::stepper::{MachineState, Stepper, StepperStatus};
+use serde::Serialize;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::task::JoinHandle;
+
+use crate::config::Config;
+use crate::recoat::{RecoatParams, blade_volts, estimated_heights_um};
+use crate::runs::{RunState, RunStore, now_rfc3339};
+use crate::trace::{SummaryAcc, TraceRow, TraceWriter};
+
+/// How often the axis is polled while waiting for it, device time.
+const POLL: Duration = Duration::from_millis(20);
+/// Piezo ramp step, device time.
+const RAMP_STEP: Duration = Duration::from_millis(5);
+/// How often the idle task refreshes the published status, wall time.
+const IDLE_REFRESH: Duration = Duration::from_millis(250);
+/// Position tolerance for "arrived", mm.
+const ARRIVED_MM: f64 = 0.01;
+
+/// The machine's devices. Dropping them — normally or while a panic
+/// unwinds — sets both piezos to 0 V and stops the axis.
+pub struct Devices<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
+    /// The horizontal axis.
+    pub stepper: S,
+    /// The blade piezos.
+    pub piezo: P,
+    /// The strain-gauge bridges.
+    pub bridges: B,
+    /// The powder pistons.
+    pub platform: L,
+    /// The devices' clock.
+    pub clock: Clock,
+}
+
+impl<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> Drop for Devices<S, P, B, L> {
+    fn drop(&mut self) {
+        self.piezo.emergency_safe();
+        self.stepper.emergency_stop();
+    }
+}
+
+/// What the daemon is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DaemonState {
+    /// Waiting for commands.
+    Idle,
+    /// Running a recoat cycle.
+    Recoating,
+    /// The device task has ended; commands are refused.
+    Stopped,
+}
+
+/// The step of a recoat cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    /// Homing the axis.
+    Homing,
+    /// Pistons and blade height.
+    Preparing,
+    /// Measuring bridge offsets.
+    Taring,
+    /// The recorded pass.
+    Pass,
+    /// Returning home, blade up.
+    Returning,
+}
+
+/// The axis part of [`MachineStatus`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct AxisStatus {
+    /// Position, mm.
+    pub position_mm: f64,
+    /// Velocity, mm/s.
+    pub velocity_mm_s: f64,
+    /// Controller state.
+    pub state: MachineState,
+    /// Whether the axis is homed.
+    pub homed: bool,
+}
+
+/// Blade-mount height estimated open loop from the piezo voltages.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct BladeHeight {
+    /// Left end, µm down.
+    pub left_um: f64,
+    /// Right end, µm down.
+    pub right_um: f64,
+}
+
+/// The state the API reports.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MachineStatus {
+    /// What the daemon is doing.
+    pub state: DaemonState,
+    /// Step of the running cycle.
+    pub phase: Option<Phase>,
+    /// The run in progress.
+    pub current_run: Option<u64>,
+    /// The axis, as last read.
+    pub stepper: Option<AxisStatus>,
+    /// Piezo voltages last written.
+    pub piezo: PiezoVolts,
+    /// Estimated blade-mount height.
+    pub blade_height_um: BladeHeight,
+    /// The last device error, if any.
+    pub last_error: Option<String>,
+}
+
+/// Why a recoat could not be started.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StartError {
+    /// Another run is in progress.
+    #[error("run {0} is in progress; stop it or wait for it to finish")]
+    Busy(u64),
+    /// The run could not be stored; nothing was started.
+    #[error("cannot store the run: {0}")]
+    Store(String),
+    /// The device task has ended.
+    #[error("the device task is not running")]
+    Unavailable,
+}
+
+/// A request to the device task.
+pub enum Command {
+    /// Start a recoat; the reply carries the run id as soon as it is stored.
+    Recoat {
+        /// Validated parameters.
+        params: RecoatParams,
+        /// Run id or refusal.
+        reply: oneshot::Sender<Result<u64, StartError>>,
+    },
+    /// Stop whatever runs and go to the safe state; the reply names the run
+    /// that was aborted, once the machine is safe and the run is stored.
+    Stop {
+        /// The aborted run, if any.
+        reply: oneshot::Sender<Option<u64>>,
+    },
+    /// Stop, go to the safe state and end the task.
+    Shutdown,
+}
+
+/// A cheap, cloneable handle to the device task.
+#[derive(Clone)]
+pub struct DeviceHandle {
+    tx: mpsc::Sender<Command>,
+    status: watch::Receiver<MachineStatus>,
+}
+
+impl DeviceHandle {
+    /// Starts a recoat.
+    ///
+    /// # Errors
+    /// [`StartError`].
+    pub async fn recoat(&self, params: RecoatParams) -> Result<u64, StartError> {
+        let (reply, rx) = oneshot::channel();
+        self.tx
+            .send(Command::Recoat { params, reply })
+            .await
+            .map_err(|_| StartError::Unavailable)?;
+        rx.await.map_err(|_| StartError::Unavailable)?
+    }
+
+    /// Stops and waits until the machine is safe; returns the aborted run.
+    ///
+    /// # Errors
+    /// [`StartError::Unavailable`] if the task has ended.
+    pub async fn stop(&self) -> Result<Option<u64>, StartError> {
+        let (reply, rx) = oneshot::channel();
+        self.tx
+            .send(Command::Stop { reply })
+            .await
+            .map_err(|_| StartError::Unavailable)?;
+        rx.await.map_err(|_| StartError::Unavailable)
+    }
+
+    /// Asks the task to go to the safe state and end.
+    pub async fn shutdown(&self) {
+        let _ = self.tx.send(Command::Shutdown).await;
+    }
+
+    /// The latest status.
+    pub fn status(&self) -> MachineStatus {
+        self.status.borrow().clone()
+    }
+
+    /// A receiver that sees every status change.
+    pub fn watch(&self) -> watch::Receiver<MachineStatus> {
+        self.status.clone()
+    }
+}
+
+/// Starts the device task.
+pub fn spawn<S, P, B, L>(
+    devices: Devices<S, P, B, L>,
+    config: Arc<Config>,
+    runs: Arc<RunStore>,
+) -> (DeviceHandle, JoinHandle<()>)
+where
+    S: Stepper + 'static,
+    P: PiezoOutput + 'static,
+    B: BridgeInput + 'static,
+    L: Platform + 'static,
+{
+    let (tx, rx) = mpsc::channel(16);
+    let initial = MachineStatus {
+        state: DaemonState::Idle,
+        phase: None,
+        current_run: None,
+        stepper: None,
+        piezo: devices.piezo.last_written(),
+        blade_height_um: BladeHeight {
+            left_um: 0.0,
+            right_um: 0.0,
+        },
+        last_error: None,
+    };
+    let (status_tx, status_rx) = watch::channel(initial.clone());
+    let task = Task {
+        dev: devices,
+        config,
+        runs,
+        rx,
+        status_tx,
+        status: initial,
+    };
+    let join = tokio::spawn(task.run());
+    (
+        DeviceHandle {
+            tx,
+            status: status_rx,
+        },
+        join,
+    )
+}
+
+/// Why a cycle ended early.
+enum Abort {
+    Stop(oneshot::Sender<Option<u64>>),
+    Shutdown,
+    Fault(String),
+}
+
+fn fault<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> Abort {
+    move |e| Abort::Fault(format!("{what}: {e}"))
+}
+
+/// Per-run bookkeeping.
+struct RunCtx {
+    id: u64,
+    acc: SummaryAcc,
+    trace: Option<TraceWriter>,
+    lost_samples: u64,
+    piezo_range: [f64; 2],
+}
+
+impl RunCtx {
+    fn note_volts(&mut self, v: PiezoVolts) {
+        for x in [v.left_v, v.right_v] {
+            self.piezo_range[0] = self.piezo_range[0].min(x);
+            self.piezo_range[1] = self.piezo_range[1].max(x);
+        }
+    }
+}
+
+struct Task<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
+    dev: Devices<S, P, B, L>,
+    config: Arc<Config>,
+    runs: Arc<RunStore>,
+    rx: mpsc::Receiver<Command>,
+    status_tx: watch::Sender<MachineStatus>,
+    status: MachineStatus,
+}
+
+/// Linear interpolation of the carriage position at device time `t_s`
+/// between two status reads.
+fn position_at(prev: &StepperStatus, cur: &StepperStatus, t_s: f64) -> f64 {
+    let (t0, t1) = (prev.at.as_secs_f64(), cur.at.as_secs_f64());
+    if t1 <= t0 || t_s >= t1 {
+        return cur.position_mm;
+    }
+    if t_s <= t0 {
+        return prev.position_mm;
+    }
+    let w = (t_s - t0) / (t1 - t0);
+    prev.position_mm + w * (cur.position_mm - prev.position_mm)
+}
+
+impl<S, P, B, L> Task<S, P, B, L>
+where
+    S: Stepper,
+    P: PiezoOutput,
+    B: BridgeInput,
+    L: Platform,
+{
+    async fn run(mut self) {
+        loop {
+            self.refresh_status().await;
+            let cmd = tokio::select! {
+                c = self.rx.recv() => c,
+                _ = tokio::time::sleep(IDLE_REFRESH) => continue,
+            };
+            match cmd {
+                None | Some(Command::Shutdown) => break,
+                Some(Command::Stop { reply }) => {
+                    self.make_safe().await;
+                    let _ = reply.send(None);
+                }
+                Some(Command::Recoat { params, reply }) => match self.runs.create(params) {
+                    Ok(rec) => {
+                        let _ = reply.send(Ok(rec.id));
+                        if self.run_recoat(rec.id, params).await {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        let _ = reply.send(Err(StartError::Store(e.to_string())));
+                    }
+                },
+            }
+        }
+        self.make_safe().await;
+        self.status.state = DaemonState::Stopped;
+        self.status.phase = None;
+        self.publish();
+        tracing::info!("device task ended in the safe state");
+    }
+
+    fn publish(&mut self) {
+        let v = self.dev.piezo.last_written();
+        let (l, r) = estimated_heights_um(&self.config, v);
+        self.status.piezo = v;
+        self.status.blade_height_um = BladeHeight {
+            left_um: l,
+            right_um: r,
+        };
+        self.status_tx.send_replace(self.status.clone());
+    }
+
+    fn publish_axis(&mut self, s: &StepperStatus) {
+        self.status.stepper = Some(AxisStatus {
+            position_mm: s.position_mm,
+            velocity_mm_s: s.velocity_mm_s,
+            state: s.state,
+            homed: s.homed,
+        });
+        self.publish();
+    }
+
+    async fn refresh_status(&mut self) {
+        match self.dev.stepper.status().await {
+            Ok(s) => self.publish_axis(&s),
+            Err(e) => {
+                self.status.last_error = Some(format!("stepper status: {e}"));
+                self.publish();
+            }
+        }
+    }
+
+    fn set_phase(&mut self, phase: Option<Phase>) {
+        self.status.phase = phase;
+        self.publish();
+    }
+
+    /// Piezos to 0 V first (lifts the blade off the powder), then the axis
+    /// stopped with its queue discarded, then acquisition stopped. Errors
+    /// are logged: every step is tried regardless.
+    async fn make_safe(&mut self) {
+        if let Err(e) = self.dev.piezo.write_safe().await {
+            tracing::error!("piezo safe write failed, forcing: {e}");
+            self.dev.piezo.emergency_safe();
+        }
+        if let Err(e) = self.dev.stepper.feedhold().await {
+            tracing::error!("feedhold failed: {e}");
+            self.dev.stepper.emergency_stop();
+        }
+        if let Err(e) = self.dev.stepper.flush_queue().await {
+            tracing::error!("queue flush failed: {e}");
+            self.dev.stepper.emergency_stop();
+        }
+        if let Err(e) = self.dev.bridges.stop().await {
+            tracing::warn!("stopping acquisition failed: {e}");
+        }
+        self.refresh_status().await;
+    }
+
+    /// Handles commands that arrive during a cycle.
+    fn poll_inbox(&mut self, run: u64) -> Result<(), Abort> {
+        loop {
+            match self.rx.try_recv() {
+                Ok(Command::Recoat { reply, .. }) => {
+                    let _ = reply.send(Err(StartError::Busy(run)));
+                }
+                Ok(Command::Stop { reply }) => return Err(Abort::Stop(reply)),
+                Ok(Command::Shutdown) | Err(mpsc::error::TryRecvError::Disconnected) => {
+                    return Err(Abort::Shutdown);
+                }
+                Err(mpsc::error::TryRecvError::Empty) => return Ok(()),
+            }
+        }
+    }
+
+    async fn wait_idle(&mut self, run: u64) -> Result<StepperStatus, Abort> {
+        loop {
+            let s = self
+                .dev
+                .stepper
+                .status()
+                .await
+                .map_err(fault("stepper status"))?;
+            self.publish_axis(&s);
+            if s.state.is_fault() {
+                return Err(Abort::Fault(format!(
+                    "motion controller entered {:?}",
+                    s.state
+                )));
+            }
+            if s.state.is_idle() {
+                return Ok(s);
+            }
+            self.poll_inbox(run)?;
+            self.dev.clock.sleep(POLL).await;
+        }
+    }
+
+    fn store(&self, id: u64, f: impl FnOnce(&mut crate::runs::RunRecord)) {
+        if let Err(e) = self.runs.update(id, f) {
+            tracing::error!("run {id}: {e}");
+        }
+    }
+
+    /// Runs one recoat and records its end. Returns true if the daemon is
+    /// shutting down.
+    async fn run_recoat(&mut self, id: u64, params: RecoatParams) -> bool {
+        tracing::info!(run = id, ?params, "recoat started");
+        self.status.state = DaemonState::Recoating;
+        self.status.current_run = Some(id);
+        self.publish();
+        self.store(id, |r| {
+            r.state = RunState::Running;
+            r.started_at = Some(now_rfc3339());
+        });
+        let mut ctx = RunCtx {
+            id,
+            acc: SummaryAcc::default(),
+            trace: None,
+            lost_samples: 0,
+            piezo_range: [0.0, 0.0],
+        };
+        let result = self.cycle(&mut ctx, params).await;
+        if result.is_err() {
+            self.make_safe().await;
+        }
+        ctx.note_volts(self.dev.piezo.last_written());
+        let mut trace_error = None;
+        if let Some(t) = ctx.trace.take() {
+            if let Err(e) = t.finish() {
+                trace_error = Some(format!("trace file: {e}"));
+            }
+        }
+        let (state, message, reply, shutdown) = match result {
+            Ok(()) => (RunState::Completed, trace_error, None, false),
+            Err(Abort::Stop(reply)) => (
+                RunState::Aborted,
+                Some("stopped by the operator".to_string()),
+                Some(reply),
+                false,
+            ),
+            Err(Abort::Shutdown) => (
+                RunState::Aborted,
+                Some("the daemon shut down".to_string()),
+                None,
+                true,
+            ),
+            Err(Abort::Fault(m)) => {
+                self.status.last_error = Some(m.clone());
+                (RunState::Fault, Some(m), None, false)
+            }
+        };
+        let summary = ctx.acc.summary();
+        let (lost, range) = (ctx.lost_samples, ctx.piezo_range);
+        self.store(id, |r| {
+            r.state = state;
+            r.finished_at = Some(now_rfc3339());
+            r.summary = Some(summary);
+            r.lost_samples = lost;
+            r.piezo_range_v = Some(range);
+            r.message = message;
+        });
+        tracing::info!(run = id, ?state, "recoat ended");
+        self.status.state = DaemonState::Idle;
+        self.status.phase = None;
+        self.status.current_run = None;
+        self.publish();
+        if let Some(reply) = reply {
+            let _ = reply.send(Some(id));
+        }
+        shutdown
+    }
+
+    async fn read_block(&mut self, ctx: &mut RunCtx) -> Result<BridgeBlock, Abort> {
+        let b = self
+            .dev
+            .bridges
+            .read_block()
+            .await
+            .map_err(fault("bridge input"))?;
+        if b.lost_samples > 0 {
+            tracing::warn!(run = ctx.id, lost = b.lost_samples, "bridge samples lost");
+            ctx.lost_samples += b.lost_samples;
+        }
+        Ok(b)
+    }
+
+    /// The thesis sequence: home if needed, set the pistons and the blade,
+    /// tare, record the pass, return home with the blade up.
+    async fn cycle(&mut self, ctx: &mut RunCtx, params: RecoatParams) -> Result<(), Abort> {
+        let id = ctx.id;
+        let clock = self.dev.clock;
+        let config = Arc::clone(&self.config);
+
+        self.set_phase(Some(Phase::Homing));
+        let t = clock.now_s();
+        let s = self
+            .dev
+            .stepper
+            .status()
+            .await
+            .map_err(fault("stepper status"))?;
+        if !s.homed {
+            self.dev.stepper.home().await.map_err(fault("homing"))?;
+            let s = self.wait_idle(id).await?;
+            if !s.homed {
+                return Err(Abort::Fault("the homing cycle did not complete".into()));
+            }
+        }
+        let homing_s = clock.now_s() - t;
+        self.store(id, |r| r.timings.homing_s = Some(homing_s));
+
+        self.set_phase(Some(Phase::Preparing));
+        let t = clock.now_s();
+        self.dev
+            .platform
+            .prepare_layer(params.layer_um)
+            .await
+            .map_err(fault("platform"))?;
+        self.poll_inbox(id)?;
+        let volts = blade_volts(&config, params.blade_height_um);
+        ctx.note_volts(volts);
+        self.dev
+            .piezo
+            .ramp_to(volts, &clock, RAMP_STEP)
+            .await
+            .map_err(fault("piezo"))?;
+        self.publish();
+        self.poll_inbox(id)?;
+
+        self.set_phase(Some(Phase::Taring));
+        self.dev
+            .bridges
+            .start()
+            .await
+            .map_err(fault("bridge input"))?;
+        let mut blocks = Vec::new();
+        let mut taken_s = 0.0;
+        while taken_s < config.recoat.tare_s {
+            let b = self.read_block(ctx).await?;
+            taken_s += b.samples_uv.len() as f64 * b.dt_s;
+            blocks.push(b);
+            self.poll_inbox(id)?;
+        }
+        let tare = Tare::measure(&blocks).ok_or_else(|| Abort::Fault("no tare data".into()))?;
+        drop(blocks);
+        let prepare_s = clock.now_s() - t;
+        self.store(id, |r| {
+            r.timings.prepare_s = Some(prepare_s);
+            r.tare_uv = Some(tare.offsets_uv);
+            r.piezo_v = Some(volts);
+        });
+
+        self.set_phase(Some(Phase::Pass));
+        let path = self.runs.trace_path(id);
+        ctx.trace = Some(TraceWriter::create(&path).map_err(fault("trace file"))?);
+        let mut prev = self
+            .dev
+            .stepper
+            .status()
+            .await
+            .map_err(fault("stepper status"))?;
+        let t_rec0 = prev.at.as_secs_f64();
+        self.dev
+            .stepper
+            .move_to(params.travel_mm, params.velocity_mm_s)
+            .await
+            .map_err(fault("pass move"))?;
+        let cal = &config.calibration;
+        let mut decimator = Decimator::new(config.bridges.decimation);
+        let mut samples: Vec<BridgeSample> = Vec::new();
+        let mut arrived_at = None;
+        loop {
+            let block = self.read_block(ctx).await?;
+            decimator.push(&block, &mut samples);
+            let cur = self
+                .dev
+                .stepper
+                .status()
+                .await
+                .map_err(fault("stepper status"))?;
+            self.publish_axis(&cur);
+            if cur.state.is_fault() {
+                return Err(Abort::Fault(format!(
+                    "motion controller entered {:?}",
+                    cur.state
+                )));
+            }
+            let trace = ctx.trace.as_mut().expect("trace open during the pass");
+            for s in samples.drain(..).filter(|s| s.t_s >= t_rec0) {
+                let uv = tare.apply(s.uv);
+                // Normal calibration is per N of downward load; report the
+                // push of the powder, positive up.
+                let fz_n = -(uv[0] + uv[1]) / cal.normal_uv_per_n;
+                let fx_n = (uv[2] + uv[3]) / cal.shear_uv_per_n;
+                ctx.acc.add(fx_n, fz_n);
+                trace
+                    .write(&TraceRow {
+                        t_s: s.t_s - t_rec0,
+                        x_mm: position_at(&prev, &cur, s.t_s),
+                        fx_n,
+                        fz_n,
+                        uv,
+                    })
+                    .map_err(fault("trace file"))?;
+            }
+            trace.flush().map_err(fault("trace file"))?;
+            prev = cur;
+            self.poll_inbox(id)?;
+            if cur.state.is_idle() {
+                if (cur.position_mm - params.travel_mm).abs() > ARRIVED_MM {
+                    return Err(Abort::Fault(format!(
+                        "the axis stopped at x = {:.3} mm short of {:.3} mm",
+                        cur.position_mm, params.travel_mm
+                    )));
+                }
+                let arrived = *arrived_at.get_or_insert(cur.at.as_secs_f64());
+                // Keep recording until a block lies wholly after the stop,
+                // so the end of the pass is in the trace.
+                if block.t0_s >= arrived {
+                    break;
+                }
+            }
+        }
+        let pass_s = arrived_at.unwrap_or(t_rec0) - t_rec0;
+        self.dev
+            .bridges
+            .stop()
+            .await
+            .map_err(fault("bridge input"))?;
+        if let Some(t) = ctx.trace.take() {
+            t.finish().map_err(fault("trace file"))?;
+        }
+        let summary = ctx.acc.summary();
+        self.store(id, |r| {
+            r.timings.pass_s = Some(pass_s);
+            r.summary = Some(summary);
+        });
+
+        self.set_phase(Some(Phase::Returning));
+        let t = clock.now_s();
+        self.dev.piezo.write_safe().await.map_err(fault("piezo"))?;
+        self.publish();
+        self.dev
+            .stepper
+            .move_to(0.0, params.velocity_mm_s)
+            .await
+            .map_err(fault("return move"))?;
+        self.wait_idle(id).await?;
+        let return_s = clock.now_s() - t;
+        self.store(id, |r| r.timings.return_s = Some(return_s));
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sim_hal::SimMachine;
+
+    fn sim(time_scale: f64) -> (Config, SimMachine) {
+        let mut config = Config::default();
+        config.sim.time_scale = time_scale;
+        let m = SimMachine::new(config.machine_spec(), config.sim.clone());
+        (config, m)
+    }
+
+    fn devices(
+        m: &SimMachine,
+    ) -> Devices<sim_hal::SimStepper, sim_hal::SimPiezo, sim_hal::SimBridges, sim_hal::SimPlatform>
+    {
+        Devices {
+            stepper: m.stepper(),
+            piezo: m.piezo(),
+            bridges: m.bridges(),
+            platform: m.platform(),
+            clock: m.clock(),
+        }
+    }
+
+    #[test]
+    fn position_is_interpolated_between_status_reads() {
+        let st = |t: u64, x: f64| StepperStatus {
+            position_mm: x,
+            velocity_mm_s: 0.0,
+            state: MachineState::Run,
+            homed: true,
+            at: Duration::from_millis(t),
+        };
+        let (a, b) = (st(1000, 10.0), st(1100, 20.0));
+        assert_eq!(position_at(&a, &b, 1.05), 15.0);
+        assert_eq!(position_at(&a, &b, 0.9), 10.0);
+        assert_eq!(position_at(&a, &b, 1.2), 20.0);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_panic_while_holding_the_devices_ends_in_the_safe_state() {
+        let (_, m) = sim(10.0);
+        let mut dev = devices(&m);
+        let task = tokio::spawn(async move {
+            dev.stepper.home().await.unwrap();
+            dev.stepper.wait_until_idle(&dev.clock, POLL).await.unwrap();
+            dev.piezo
+                .ramp_to(PiezoVolts::both(5.0), &dev.clock, RAMP_STEP)
+                .await
+                .unwrap();
+            dev.stepper.move_to(300.0, 100.0).await.unwrap();
+            dev.clock.sleep(Duration::from_millis(500)).await;
+            panic!("injected fault while moving with the blade down");
+        });
+        let err = task.await.unwrap_err();
+        assert!(err.is_panic());
+        let a = m.probe();
+        assert_eq!(a.piezo, PiezoVolts::SAFE, "blade up after the panic");
+        m.clock().sleep(Duration::from_millis(500)).await;
+        let b = m.probe();
+        assert!(b.x_mm < 290.0, "stopped short of the target: {b:?}");
+        assert_eq!(b.velocity_mm_s, 0.0, "axis at rest: {b:?}");
+        assert_eq!(a.blade_left_um, 0.0, "the blade mount is back up");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn shutdown_during_a_pass_aborts_the_run_and_keeps_its_trace() {
+        let (config, m) = sim(10.0);
+        let dir = tempfile::tempdir().unwrap();
+        let runs = Arc::new(RunStore::open(dir.path()).unwrap());
+        let (handle, join) = spawn(devices(&m), Arc::new(config), Arc::clone(&runs));
+        let id = handle
+            .recoat(RecoatParams {
+                velocity_mm_s: 20.0,
+                layer_um: 50.0,
+                travel_mm: 310.0,
+                blade_height_um: 30.0,
+            })
+            .await
+            .unwrap();
+        let mut w = handle.watch();
+        w.wait_for(|s| s.phase == Some(Phase::Pass)).await.unwrap();
+        m.clock().sleep(Duration::from_secs(2)).await;
+        assert!(m.probe().piezo.left_v > 1.0, "blade down during the pass");
+        handle.shutdown().await;
+        join.await.unwrap();
+        let p = m.probe();
+        assert_eq!(p.piezo, PiezoVolts::SAFE);
+        m.clock().sleep(Duration::from_millis(300)).await;
+        assert_eq!(m.probe().velocity_mm_s, 0.0);
+        assert!(m.probe().x_mm < 300.0);
+        let rec = runs.get(id).unwrap();
+        assert_eq!(rec.state, RunState::Aborted);
+        let trace = std::fs::read_to_string(runs.trace_path(id)).unwrap();
+        assert!(trace.lines().count() > 100, "trace kept");
+        assert_eq!(handle.status().state, DaemonState::Stopped);
+    }
+}

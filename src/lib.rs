@@ -1,0 +1,109 @@
+//! The recoater daemon: configuration, the device task that owns the
+//! machine, run records and traces, and the REST API.
+#![warn(missing_docs)]
+
+pub mod api;
+pub mod config;
+pub mod device;
+pub mod recoat;
+pub mod runs;
+pub mod trace;
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+
+use config::{Backend, Config};
+use device::Devices;
+use runs::RunStore;
+
+/// Longest wait for the device task to reach the safe state at shutdown.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+
+/// Why the daemon could not start or ended badly.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// The configured backend cannot be used.
+    #[error("{0}")]
+    Backend(String),
+    /// The run store could not be opened.
+    #[error(transparent)]
+    Store(#[from] runs::StoreError),
+    /// The HTTP server failed.
+    #[error("http server: {0}")]
+    Http(std::io::Error),
+    /// The device task ended unexpectedly.
+    #[error("the device task ended unexpectedly ({0}); the outputs were set to the safe state")]
+    DeviceTask(String),
+}
+
+/// Runs the daemon on `listener` until `shutdown` completes: on shutdown the
+/// device task goes to the safe state first, then the HTTP server stops.
+///
+/// # Errors
+/// [`ServeError`].
+pub async fn serve(
+    config: Config,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let config = Arc::new(config);
+    let runs = Arc::new(RunStore::open(&config.daemon.data_dir)?);
+    let (device, mut device_task) = match config.machine.backend {
+        Backend::Sim => {
+            let m = sim_hal::SimMachine::new(config.machine_spec(), config.sim.clone());
+            let devices = Devices {
+                stepper: m.stepper(),
+                piezo: m.piezo(),
+                bridges: m.bridges(),
+                platform: m.platform(),
+                clock: m.clock(),
+            };
+            device::spawn(devices, Arc::clone(&config), Arc::clone(&runs))
+        }
+        Backend::Hardware => {
+            return Err(ServeError::Backend(
+                "backend \"hardware\" is not supported by this build (no TinyG or NI-DAQmx driver); \
+                 use backend = \"sim\""
+                    .into(),
+            ));
+        }
+    };
+    let state = api::AppState {
+        device: device.clone(),
+        runs,
+        config,
+    };
+    let (http_stop, http_stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(
+        axum::serve(listener, api::app(state))
+            .with_graceful_shutdown(async {
+                let _ = http_stopped.await;
+            })
+            .into_future(),
+    );
+    let outcome = tokio::select! {
+        _ = shutdown => {
+            tracing::info!("shutting down: outputs to the safe state");
+            device.shutdown().await;
+            match tokio::time::timeout(SHUTDOWN_GRACE, &mut device_task).await {
+                Ok(Ok(())) => Ok(()),
+                Ok(Err(e)) => Err(ServeError::DeviceTask(e.to_string())),
+                Err(_) => Err(ServeError::DeviceTask("no safe state within the grace period".into())),
+            }
+        }
+        r = &mut device_task => Err(ServeError::DeviceTask(match r {
+            Ok(()) => "it returned".into(),
+            Err(e) => e.to_string(),
+        })),
+    };
+    let _ = http_stop.send(());
+    match server.await {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => return Err(ServeError::Http(e)),
+        Err(e) => return Err(ServeError::Http(std::io::Error::other(e))),
+    }
+    outcome
+}

@@ -1,0 +1,180 @@
+//! Recoat parameters: the request as an operator sends it, its validation
+//! against the configured limits, and the blade voltages for a pass.
+
+use hal::piezo::PiezoVolts;
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+
+/// A recoat request as received over the API.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecoatRequest {
+    /// Blade velocity over the bed, mm/s.
+    pub velocity_mm_s: f64,
+    /// Layer thickness (build platform drop), µm.
+    pub layer_um: f64,
+    /// Length of the pass, mm; the configured travel if absent.
+    pub travel_mm: Option<f64>,
+    /// Blade-mount height for the pass, µm down; the configured one if absent.
+    pub blade_height_um: Option<f64>,
+}
+
+/// Validated parameters of one recoat.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RecoatParams {
+    /// Blade velocity, mm/s.
+    pub velocity_mm_s: f64,
+    /// Layer thickness, µm.
+    pub layer_um: f64,
+    /// Pass length, mm.
+    pub travel_mm: f64,
+    /// Blade-mount height, µm down.
+    pub blade_height_um: f64,
+}
+
+/// A request field out of range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field} = {value}: {allowed}")]
+pub struct FieldError {
+    /// The JSON field.
+    pub field: &'static str,
+    /// The value received.
+    pub value: f64,
+    /// What is allowed.
+    pub allowed: String,
+}
+
+fn field(field: &'static str, value: f64, ok: bool, allowed: String) -> Result<(), FieldError> {
+    if ok && value.is_finite() {
+        Ok(())
+    } else {
+        Err(FieldError {
+            field,
+            value,
+            allowed,
+        })
+    }
+}
+
+impl RecoatRequest {
+    /// Checks the request against the configuration and fills in defaults.
+    ///
+    /// # Errors
+    /// The first field out of range, with its allowed range.
+    pub fn validate(&self, config: &Config) -> Result<RecoatParams, FieldError> {
+        let vmax = config.axis.max_velocity_mm_s;
+        field(
+            "velocity_mm_s",
+            self.velocity_mm_s,
+            self.velocity_mm_s > 0.0 && self.velocity_mm_s <= vmax,
+            format!("must be in 0 < v <= {vmax} mm/s"),
+        )?;
+        let (lo, hi) = (config.recoat.layer_min_um, config.recoat.layer_max_um);
+        field(
+            "layer_um",
+            self.layer_um,
+            self.layer_um >= lo && self.layer_um <= hi,
+            format!("must be in {lo}..={hi} µm"),
+        )?;
+        let travel_mm = self.travel_mm.unwrap_or(config.axis.travel_mm);
+        let (tmin, tmax) = (config.axis.soft_min_mm, config.axis.soft_max_mm);
+        field(
+            "travel_mm",
+            travel_mm,
+            travel_mm > tmin && travel_mm <= tmax,
+            format!("must be in {tmin} < travel <= {tmax} mm"),
+        )?;
+        let blade_height_um = self
+            .blade_height_um
+            .unwrap_or(config.recoat.blade_height_um);
+        let reach = config.max_blade_height_um();
+        field(
+            "blade_height_um",
+            blade_height_um,
+            (0.0..=reach).contains(&blade_height_um),
+            format!("must be in 0..={reach:.1} µm"),
+        )?;
+        Ok(RecoatParams {
+            velocity_mm_s: self.velocity_mm_s,
+            layer_um: self.layer_um,
+            travel_mm,
+            blade_height_um,
+        })
+    }
+}
+
+/// DAQ voltages that put both ends of the blade mount at `height_um`,
+/// approached from 0 V, using the rising-voltage transfer functions (the
+/// thesis's open-loop method).
+pub fn blade_volts(config: &Config, height_um: f64) -> PiezoVolts {
+    let p = &config.piezo;
+    PiezoVolts {
+        left_v: (height_um / (p.rise_left_um_per_v * p.amplifier_gain)).clamp(0.0, 10.0),
+        right_v: (height_um / (p.rise_right_um_per_v * p.amplifier_gain)).clamp(0.0, 10.0),
+    }
+}
+
+/// The blade-mount heights (left, right, µm down) that `volts` give on the
+/// rising branch: an open-loop estimate, not a measurement.
+pub fn estimated_heights_um(config: &Config, volts: PiezoVolts) -> (f64, f64) {
+    let p = &config.piezo;
+    (
+        volts.left_v * p.rise_left_um_per_v * p.amplifier_gain,
+        volts.right_v * p.rise_right_um_per_v * p.amplifier_gain,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn req(v: f64, layer: f64) -> RecoatRequest {
+        RecoatRequest {
+            velocity_mm_s: v,
+            layer_um: layer,
+            travel_mm: None,
+            blade_height_um: None,
+        }
+    }
+
+    #[test]
+    fn defaults_come_from_the_config() {
+        let c = Config::default();
+        let p = req(100.0, 50.0).validate(&c).unwrap();
+        assert_eq!(p.travel_mm, 310.0);
+        assert_eq!(p.blade_height_um, 30.0);
+    }
+
+    #[test]
+    fn limits_are_enforced_with_the_field_name() {
+        let c = Config::default();
+        for (r, f) in [
+            (req(0.0, 50.0), "velocity_mm_s"),
+            (req(151.0, 50.0), "velocity_mm_s"),
+            (req(f64::NAN, 50.0), "velocity_mm_s"),
+            (req(100.0, -5.0), "layer_um"),
+            (req(100.0, 500.0), "layer_um"),
+            (req(100.0, 19.9), "layer_um"),
+        ] {
+            assert_eq!(r.validate(&c).unwrap_err().field, f);
+        }
+        let mut r = req(10.0, 50.0);
+        r.travel_mm = Some(321.0);
+        assert_eq!(r.validate(&c).unwrap_err().field, "travel_mm");
+        r.travel_mm = None;
+        r.blade_height_um = Some(70.0);
+        assert_eq!(r.validate(&c).unwrap_err().field, "blade_height_um");
+    }
+
+    #[test]
+    fn blade_volts_invert_the_rising_transfer_function() {
+        // 30 µm / (0.4545 µm/V · 15) = 4.400 V; right 30 / (0.5102 · 15) = 3.920 V.
+        let c = Config::default();
+        let v = blade_volts(&c, 30.0);
+        assert!((v.left_v - 4.4004).abs() < 1e-3, "{v:?}");
+        assert!((v.right_v - 3.9200).abs() < 1e-3, "{v:?}");
+        let (l, r) = estimated_heights_um(&c, v);
+        assert!((l - 30.0).abs() < 1e-9 && (r - 30.0).abs() < 1e-9);
+    }
+}

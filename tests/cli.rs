@@ -1,0 +1,153 @@
+//! The `recoater` binary as a subprocess: configuration errors, shutdown by
+//! signal in the middle of a pass, and recovery after a crash.
+
+mod common;
+
+use std::process::Command;
+use std::time::Duration;
+
+use common::Daemon;
+use serde_json::{Value, json};
+
+fn recoater(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_bad_config_stops_the_daemon_with_the_key_and_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("bad.toml");
+    std::fs::write(&cfg, "[axis]\nmax_velocity_mm_s = 250.0\n").unwrap();
+    let data = dir.path().join("data");
+    let out = recoater(&[
+        "serve",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--port",
+        "0",
+        "--data-dir",
+        data.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("axis.max_velocity_mm_s") && err.contains("0 < v <= 150"),
+        "{err}"
+    );
+    assert!(!data.exists(), "a refused start creates nothing");
+
+    std::fs::write(&cfg, "[bridges]\nsample_rate_divisor = 40\n").unwrap();
+    let out = recoater(&["check-config", cfg.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("bridges.sample_rate_divisor"));
+
+    let out = recoater(&["check-config", "/nonexistent/recoater.toml"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/recoater.toml"));
+
+    let d = Daemon::start(dir.path(), 1.0);
+    let s = d.status();
+    assert_eq!(s["state"], "idle");
+    let port = d.base.rsplit(':').next().unwrap().to_string();
+    let other = dir.path().join("other");
+    let out = recoater(&[
+        "serve",
+        "--port",
+        &port,
+        "--data-dir",
+        other.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success(), "a port in use is an error");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cannot listen"));
+}
+
+#[test]
+fn shipped_configs_check_and_the_hardware_backend_is_refused_clearly() {
+    let root = common::root();
+    let out = recoater(&[
+        "check-config",
+        root.join("config/hamr.toml").to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let out = recoater(&[
+        "serve",
+        "--config",
+        root.join("config/hamr.toml").to_str().unwrap(),
+        "--port",
+        "0",
+        "--data-dir",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("backend \"hardware\""));
+}
+
+fn start_slow_recoat(d: &Daemon) -> u64 {
+    let r = d.post_json(
+        "/api/v1/recoats",
+        &json!({"velocity_mm_s": 10, "layer_um": 50}),
+    );
+    assert_eq!(r.status(), 202);
+    let id = r.json::<Value>().unwrap()["id"].as_u64().unwrap();
+    d.wait_status(Duration::from_secs(20), |s| {
+        s["phase"] == "pass" && s["stepper"]["position_mm"].as_f64().unwrap() > 20.0
+    });
+    id
+}
+
+#[test]
+fn sigterm_during_a_pass_aborts_the_run_keeps_the_trace_and_exits_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut d = Daemon::start(dir.path(), 5.0);
+    let id = start_slow_recoat(&d);
+    d.signal("TERM");
+    let status = d.wait_exit(Duration::from_secs(15));
+    assert!(status.success(), "{status:?}");
+
+    let rec: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join(format!("runs/{id}/run.json"))).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(rec["state"], "aborted");
+    assert!(rec["message"].as_str().unwrap().contains("shut down"));
+    let trace = std::fs::read_to_string(dir.path().join(format!("runs/{id}/trace.csv"))).unwrap();
+    assert!(trace.lines().count() > 100);
+
+    // A restarted daemon serves the same run.
+    let d = Daemon::start(dir.path(), 5.0);
+    assert_eq!(
+        d.get_json(&format!("/api/v1/recoats/{id}"))["state"],
+        "aborted"
+    );
+}
+
+#[test]
+fn a_run_cut_short_by_a_crash_is_interrupted_after_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut d = Daemon::start(dir.path(), 5.0);
+    let id = start_slow_recoat(&d);
+    d.signal("KILL");
+    d.wait_exit(Duration::from_secs(5));
+    let d = Daemon::start(dir.path(), 5.0);
+    let rec = d.get_json(&format!("/api/v1/recoats/{id}"));
+    assert_eq!(rec["state"], "interrupted", "{rec}");
+    let csv = d
+        .get(&format!("/api/v1/recoats/{id}/trace"))
+        .text()
+        .unwrap();
+    assert!(csv.lines().count() > 10, "the partial trace is kept");
+    // The next run gets a fresh id.
+    let r = d.post_json(
+        "/api/v1/recoats",
+        &json!({"velocity_mm_s": 150, "layer_um": 50, "travel_mm": 10}),
+    );
+    assert_eq!(r.json::<Value>().unwrap()["id"], id + 1);
+}

@@ -1,0 +1,172 @@
+//! A real daemon in a subprocess, on a free port, with its own data
+//! directory, and small HTTP helpers.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn default_config() -> PathBuf {
+    root().join("config/default.toml")
+}
+
+pub struct Daemon {
+    pub child: Child,
+    pub base: String,
+    pub http: reqwest::blocking::Client,
+}
+
+impl Daemon {
+    /// Starts `recoater serve` with the default config on port 0.
+    pub fn start(data_dir: &Path, time_scale: f64) -> Self {
+        Self::start_with(&default_config(), data_dir, time_scale)
+    }
+
+    pub fn start_with(config: &Path, data_dir: &Path, time_scale: f64) -> Self {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_recoater"))
+            .args(["serve", "--config"])
+            .arg(config)
+            .args(["--port", "0", "--data-dir"])
+            .arg(data_dir)
+            .args(["--time-scale", &time_scale.to_string()])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start recoater");
+        let stdout = child.stdout.take().unwrap();
+        let mut line = String::new();
+        BufReader::new(stdout).read_line(&mut line).unwrap();
+        let base = line
+            .trim()
+            .strip_prefix("recoater listening on ")
+            .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+            .to_string();
+        let http = reqwest::blocking::Client::builder()
+            .timeout(Duration::from_secs(30))
+            .build()
+            .unwrap();
+        Self { child, base, http }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+
+    pub fn get(&self, path: &str) -> reqwest::blocking::Response {
+        self.http.get(self.url(path)).send().unwrap()
+    }
+
+    pub fn get_json(&self, path: &str) -> Value {
+        let r = self.get(path);
+        assert!(r.status().is_success(), "GET {path}: {}", r.status());
+        r.json().unwrap()
+    }
+
+    pub fn post_json(&self, path: &str, body: &Value) -> reqwest::blocking::Response {
+        self.http.post(self.url(path)).json(body).send().unwrap()
+    }
+
+    pub fn post_raw(
+        &self,
+        path: &str,
+        content_type: &str,
+        body: &str,
+    ) -> reqwest::blocking::Response {
+        self.http
+            .post(self.url(path))
+            .header("content-type", content_type)
+            .body(body.to_string())
+            .send()
+            .unwrap()
+    }
+
+    pub fn status(&self) -> Value {
+        self.get_json("/api/v1/status")
+    }
+
+    /// Polls a run until `done` holds for it, or panics after `timeout`.
+    pub fn wait_run(&self, id: u64, timeout: Duration, done: impl Fn(&Value) -> bool) -> Value {
+        let t0 = Instant::now();
+        loop {
+            let r = self.get_json(&format!("/api/v1/recoats/{id}"));
+            if done(&r) {
+                return r;
+            }
+            assert!(t0.elapsed() < timeout, "run {id} did not get there: {r}");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Polls the status until `cond` holds, or panics after `timeout`.
+    pub fn wait_status(&self, timeout: Duration, cond: impl Fn(&Value) -> bool) -> Value {
+        let t0 = Instant::now();
+        loop {
+            let s = self.status();
+            if cond(&s) {
+                return s;
+            }
+            assert!(t0.elapsed() < timeout, "status never got there: {s}");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([&format!("-{sig}"), &self.child.id().to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill -{sig}");
+    }
+
+    /// Waits for the process to exit and returns its exit status.
+    pub fn wait_exit(&mut self, timeout: Duration) -> std::process::ExitStatus {
+        let t0 = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s;
+            }
+            assert!(t0.elapsed() < timeout, "daemon did not exit");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// A parsed trace.
+pub struct Trace {
+    pub rows: Vec<[f64; 8]>,
+}
+
+impl Trace {
+    pub fn parse(csv: &str) -> Self {
+        let mut lines = csv.lines();
+        assert_eq!(
+            lines.next(),
+            Some("t_s,x_mm,fx_n,fz_n,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv")
+        );
+        let rows = lines
+            .map(|l| {
+                let v: Vec<f64> = l.split(',').map(|c| c.parse().unwrap()).collect();
+                v.try_into().unwrap()
+            })
+            .collect();
+        Self { rows }
+    }
+}
