@@ -78,7 +78,8 @@ impl From<StartError> for ApiError {
         let status = match e {
             StartError::Busy(_) => StatusCode::CONFLICT,
             StartError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
-            StartError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+            StartError::Unavailable | StartError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
+            StartError::Alarm(_) => StatusCode::CONFLICT,
         };
         Self::new(status, e.to_string())
     }
@@ -92,6 +93,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/recoats/{id}", get(get_recoat))
         .route("/api/v1/recoats/{id}/trace", get(get_trace))
         .route("/api/v1/stop", post(stop))
+        .route("/api/v1/alarm/clear", post(clear_alarm))
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .with_state(state)
 }
@@ -162,4 +164,9 @@ async fn get_trace(
 async fn stop(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
     let aborted = s.device.stop().await?;
     Ok(Json(json!({ "stopped": true, "aborted_run": aborted })))
+}
+
+async fn clear_alarm(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
+    s.device.clear_alarm().await?;
+    Ok(Json(json!({ "cleared": true })))
 }

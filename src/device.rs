@@ -6,6 +6,7 @@
 //! held) on every stop, fault and shutdown; [`Devices`] does the same from
 //! `Drop`, so a panic ends there too.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -13,7 +14,7 @@ use hal::Clock;
 use hal::bridge::{BridgeBlock, BridgeInput, BridgeSample, Decimator, Tare};
 use hal::piezo::{PiezoOutput, PiezoVolts};
 use hal::platform::Platform;
-use hal::stepper::{MachineState, Stepper, StepperStatus};
+use hal::stepper::{self, LinkState, MachineState, Stepper, StepperStatus};
 use serde::Serialize;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
@@ -29,6 +30,8 @@ const POLL: Duration = Duration::from_millis(20);
 const RAMP_STEP: Duration = Duration::from_millis(5);
 /// How often the idle task refreshes the published status, wall time.
 const IDLE_REFRESH: Duration = Duration::from_millis(250);
+/// Longest wait for the axis to come to rest after a stop, device time.
+const SETTLE_MAX: Duration = Duration::from_secs(3);
 /// Position tolerance for "arrived", mm.
 const ARRIVED_MM: f64 = 0.01;
 
@@ -119,6 +122,8 @@ pub struct MachineStatus {
     pub piezo: PiezoVolts,
     /// Estimated blade-mount height.
     pub blade_height_um: BladeHeight,
+    /// The link to the motion controller, for axes behind one.
+    pub link: Option<LinkState>,
     /// The last device error, if any.
     pub last_error: Option<String>,
 }
@@ -135,6 +140,12 @@ pub enum StartError {
     /// The device task has ended.
     #[error("the device task is not running")]
     Unavailable,
+    /// The motion controller cannot take commands (link down).
+    #[error("the motion controller is not available: {0}")]
+    NotReady(String),
+    /// The motion controller is in an alarm state.
+    #[error("the motion controller is in alarm: {0}; clear it with POST /api/v1/alarm/clear")]
+    Alarm(String),
 }
 
 /// A request to the device task.
@@ -151,6 +162,11 @@ pub enum Command {
     Stop {
         /// The aborted run, if any.
         reply: oneshot::Sender<Option<u64>>,
+    },
+    /// Clear a motion-controller alarm.
+    ClearAlarm {
+        /// The result.
+        reply: oneshot::Sender<Result<(), StartError>>,
     },
     /// Stop, go to the safe state and end the task.
     Shutdown,
@@ -188,6 +204,19 @@ impl DeviceHandle {
             .await
             .map_err(|_| StartError::Unavailable)?;
         rx.await.map_err(|_| StartError::Unavailable)
+    }
+
+    /// Clears a motion-controller alarm.
+    ///
+    /// # Errors
+    /// [`StartError`] if the controller refused or is unreachable.
+    pub async fn clear_alarm(&self) -> Result<(), StartError> {
+        let (reply, rx) = oneshot::channel();
+        self.tx
+            .send(Command::ClearAlarm { reply })
+            .await
+            .map_err(|_| StartError::Unavailable)?;
+        rx.await.map_err(|_| StartError::Unavailable)?
     }
 
     /// Asks the task to go to the safe state and end.
@@ -229,6 +258,7 @@ where
             left_um: 0.0,
             right_um: 0.0,
         },
+        link: devices.stepper.link(),
         last_error: None,
     };
     let (status_tx, status_rx) = watch::channel(initial.clone());
@@ -255,10 +285,21 @@ enum Abort {
     Stop(oneshot::Sender<Option<u64>>),
     Shutdown,
     Fault(String),
+    Disconnected(String),
 }
 
 fn fault<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> Abort {
     move |e| Abort::Fault(format!("{what}: {e}"))
+}
+
+/// Axis errors: a lost link is told apart from other faults.
+fn axis<E: stepper::Error>(what: &'static str) -> impl FnOnce(E) -> Abort {
+    move |e| match e.kind() {
+        stepper::ErrorKind::Disconnected | stepper::ErrorKind::Timeout => {
+            Abort::Disconnected(format!("{what}: {e}"))
+        }
+        _ => Abort::Fault(format!("{what}: {e}")),
+    }
 }
 
 /// Per-run bookkeeping.
@@ -322,16 +363,33 @@ where
                     self.make_safe().await;
                     let _ = reply.send(None);
                 }
-                Some(Command::Recoat { params, reply }) => match self.runs.create(params) {
-                    Ok(rec) => {
-                        let _ = reply.send(Ok(rec.id));
-                        if self.run_recoat(rec.id, params).await {
-                            break;
-                        }
+                Some(Command::ClearAlarm { reply }) => {
+                    let r = self
+                        .dev
+                        .stepper
+                        .clear_alarm()
+                        .await
+                        .map_err(|e| StartError::NotReady(e.to_string()));
+                    if r.is_ok() {
+                        self.status.last_error = None;
                     }
+                    let _ = reply.send(r);
+                }
+                Some(Command::Recoat { params, reply }) => match self.ready_for_motion().await {
                     Err(e) => {
-                        let _ = reply.send(Err(StartError::Store(e.to_string())));
+                        let _ = reply.send(Err(e));
                     }
+                    Ok(()) => match self.runs.create(params) {
+                        Ok(rec) => {
+                            let _ = reply.send(Ok(rec.id));
+                            if self.run_recoat(rec.id, params).await {
+                                break;
+                            }
+                        }
+                        Err(e) => {
+                            let _ = reply.send(Err(StartError::Store(e.to_string())));
+                        }
+                    },
                 },
             }
         }
@@ -342,10 +400,20 @@ where
         tracing::info!("device task ended in the safe state");
     }
 
+    /// Refuses to start motion on an axis that is unreachable or alarmed.
+    async fn ready_for_motion(&mut self) -> Result<(), StartError> {
+        match self.dev.stepper.status().await {
+            Err(e) => Err(StartError::NotReady(e.to_string())),
+            Ok(s) if s.state.is_fault() => Err(StartError::Alarm(format!("state {:?}", s.state))),
+            Ok(_) => Ok(()),
+        }
+    }
+
     fn publish(&mut self) {
         let v = self.dev.piezo.last_written();
         let (l, r) = estimated_heights_um(&self.config, v);
         self.status.piezo = v;
+        self.status.link = self.dev.stepper.link();
         self.status.blade_height_um = BladeHeight {
             left_um: l,
             right_um: r,
@@ -397,6 +465,21 @@ where
         if let Err(e) = self.dev.bridges.stop().await {
             tracing::warn!("stopping acquisition failed: {e}");
         }
+        // Wait (bounded) for the axis to come to rest, so that "stopped"
+        // means stopped.
+        let deadline = self.dev.clock.now() + SETTLE_MAX;
+        while self.dev.clock.now() < deadline {
+            match self.dev.stepper.status().await {
+                Ok(s) => {
+                    self.publish_axis(&s);
+                    if !s.state.is_moving() && s.velocity_mm_s.abs() < 1e-6 {
+                        break;
+                    }
+                }
+                Err(_) => break,
+            }
+            self.dev.clock.sleep(POLL).await;
+        }
         self.refresh_status().await;
     }
 
@@ -405,6 +488,9 @@ where
         loop {
             match self.rx.try_recv() {
                 Ok(Command::Recoat { reply, .. }) => {
+                    let _ = reply.send(Err(StartError::Busy(run)));
+                }
+                Ok(Command::ClearAlarm { reply }) => {
                     let _ = reply.send(Err(StartError::Busy(run)));
                 }
                 Ok(Command::Stop { reply }) => return Err(Abort::Stop(reply)),
@@ -423,7 +509,7 @@ where
                 .stepper
                 .status()
                 .await
-                .map_err(fault("stepper status"))?;
+                .map_err(axis("stepper status"))?;
             self.publish_axis(&s);
             if s.state.is_fault() {
                 return Err(Abort::Fault(format!(
@@ -492,6 +578,10 @@ where
                 self.status.last_error = Some(m.clone());
                 (RunState::Fault, Some(m), None, false)
             }
+            Err(Abort::Disconnected(m)) => {
+                self.status.last_error = Some(m.clone());
+                (RunState::Disconnected, Some(m), None, false)
+            }
         };
         let summary = ctx.acc.summary();
         let (lost, range) = (ctx.lost_samples, ctx.piezo_range);
@@ -542,9 +632,9 @@ where
             .stepper
             .status()
             .await
-            .map_err(fault("stepper status"))?;
+            .map_err(axis("stepper status"))?;
         if !s.homed {
-            self.dev.stepper.home().await.map_err(fault("homing"))?;
+            self.dev.stepper.home().await.map_err(axis("homing"))?;
             let s = self.wait_idle(id).await?;
             if !s.homed {
                 return Err(Abort::Fault("the homing cycle did not complete".into()));
@@ -602,26 +692,30 @@ where
             .stepper
             .status()
             .await
-            .map_err(fault("stepper status"))?;
+            .map_err(axis("stepper status"))?;
         let t_rec0 = prev.at.as_secs_f64();
         self.dev
             .stepper
             .move_to(params.travel_mm, params.velocity_mm_s)
             .await
-            .map_err(fault("pass move"))?;
+            .map_err(axis("pass move"))?;
         let cal = &config.calibration;
         let mut decimator = Decimator::new(config.bridges.decimation);
         let mut samples: Vec<BridgeSample> = Vec::new();
+        // Samples wait here until an axis report at or after their time
+        // exists, so x is interpolated between reports, never extrapolated.
+        let mut pending: VecDeque<BridgeSample> = VecDeque::new();
         let mut arrived_at = None;
         loop {
             let block = self.read_block(ctx).await?;
             decimator.push(&block, &mut samples);
+            pending.extend(samples.drain(..).filter(|s| s.t_s >= t_rec0));
             let cur = self
                 .dev
                 .stepper
                 .status()
                 .await
-                .map_err(fault("stepper status"))?;
+                .map_err(axis("stepper status"))?;
             self.publish_axis(&cur);
             if cur.state.is_fault() {
                 return Err(Abort::Fault(format!(
@@ -629,8 +723,20 @@ where
                     cur.state
                 )));
             }
+            let stopped = cur.state.is_idle();
+            if stopped && (cur.position_mm - params.travel_mm).abs() > ARRIVED_MM {
+                return Err(Abort::Fault(format!(
+                    "the axis stopped at x = {:.3} mm short of {:.3} mm",
+                    cur.position_mm, params.travel_mm
+                )));
+            }
+            let done = stopped && block.t0_s >= *arrived_at.get_or_insert(cur.at.as_secs_f64());
             let trace = ctx.trace.as_mut().expect("trace open during the pass");
-            for s in samples.drain(..).filter(|s| s.t_s >= t_rec0) {
+            while let Some(s) = pending.front() {
+                if s.t_s > cur.at.as_secs_f64() && !done {
+                    break;
+                }
+                let s = pending.pop_front().expect("non-empty");
                 let uv = tare.apply(s.uv);
                 // Normal calibration is per N of downward load; report the
                 // push of the powder, positive up.
@@ -648,21 +754,12 @@ where
                     .map_err(fault("trace file"))?;
             }
             trace.flush().map_err(fault("trace file"))?;
-            prev = cur;
+            if cur.at > prev.at {
+                prev = cur;
+            }
             self.poll_inbox(id)?;
-            if cur.state.is_idle() {
-                if (cur.position_mm - params.travel_mm).abs() > ARRIVED_MM {
-                    return Err(Abort::Fault(format!(
-                        "the axis stopped at x = {:.3} mm short of {:.3} mm",
-                        cur.position_mm, params.travel_mm
-                    )));
-                }
-                let arrived = *arrived_at.get_or_insert(cur.at.as_secs_f64());
-                // Keep recording until a block lies wholly after the stop,
-                // so the end of the pass is in the trace.
-                if block.t0_s >= arrived {
-                    break;
-                }
+            if done {
+                break;
             }
         }
         let pass_s = arrived_at.unwrap_or(t_rec0) - t_rec0;
@@ -688,7 +785,7 @@ where
             .stepper
             .move_to(0.0, params.velocity_mm_s)
             .await
-            .map_err(fault("return move"))?;
+            .map_err(axis("return move"))?;
         self.wait_idle(id).await?;
         let return_s = clock.now_s() - t;
         self.store(id, |r| r.timings.return_s = Some(return_s));

@@ -39,6 +39,22 @@ pub enum ServeError {
     DeviceTask(String),
 }
 
+fn spawn_devices<S: hal::stepper::Stepper + 'static>(
+    stepper: S,
+    m: &sim_hal::SimMachine,
+    config: Arc<Config>,
+    runs: Arc<RunStore>,
+) -> (device::DeviceHandle, tokio::task::JoinHandle<()>) {
+    let devices = Devices {
+        stepper,
+        piezo: m.piezo(),
+        bridges: m.bridges(),
+        platform: m.platform(),
+        clock: m.clock(),
+    };
+    device::spawn(devices, config, runs)
+}
+
 /// Runs the daemon on `listener` until `shutdown` completes: on shutdown the
 /// device task goes to the safe state first, then the HTTP server stops.
 ///
@@ -51,21 +67,34 @@ pub async fn serve(
 ) -> Result<(), ServeError> {
     let config = Arc::new(config);
     let runs = Arc::new(RunStore::open(&config.daemon.data_dir)?);
+    // Whatever must live as long as the devices (the TinyG emulator).
+    let mut _keep_alive: Option<Box<dyn std::any::Any + Send>> = None;
     let (device, mut device_task) = match config.machine.backend {
         Backend::Sim => {
             let m = sim_hal::SimMachine::new(config.machine_spec(), config.sim.clone());
-            let devices = Devices {
-                stepper: m.stepper(),
-                piezo: m.piezo(),
-                bridges: m.bridges(),
-                platform: m.platform(),
-                clock: m.clock(),
-            };
-            device::spawn(devices, Arc::clone(&config), Arc::clone(&runs))
+            match config.sim.stepper {
+                sim_hal::SimStepperKind::Model => {
+                    spawn_devices(m.stepper(), &m, Arc::clone(&config), Arc::clone(&runs))
+                }
+                sim_hal::SimStepperKind::Emulator => {
+                    let link = config.daemon.data_dir.join("tinyg-emulator");
+                    let emu = m
+                        .tinyg_emulator(sim_hal::tinyg_emu::EmulatorConfig::new(&link))
+                        .map_err(|e| ServeError::Backend(format!("TinyG emulator: {e}")))?;
+                    let settings = hal::tinyg::TinygSettings::new(&link, config.axis_limits());
+                    let driver = hal::tinyg::TinyG::start(settings, m.clock());
+                    driver
+                        .wait_connected(Duration::from_secs(5))
+                        .await
+                        .map_err(|e| ServeError::Backend(format!("TinyG emulator: {e}")))?;
+                    _keep_alive = Some(Box::new(emu));
+                    spawn_devices(driver, &m, Arc::clone(&config), Arc::clone(&runs))
+                }
+            }
         }
         Backend::Hardware => {
             return Err(ServeError::Backend(
-                "backend \"hardware\" is not supported by this build (no TinyG or NI-DAQmx driver); \
+                "backend \"hardware\" is not supported by this build (no NI-DAQmx driver); \
                  use backend = \"sim\""
                     .into(),
             ));

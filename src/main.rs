@@ -35,6 +35,10 @@ enum Cmd {
         /// Override `sim.time_scale`.
         #[arg(long)]
         time_scale: Option<f64>,
+        /// Override `sim.stepper`: `model` or `emulator` (the TinyG driver
+        /// talking to an emulated board over a pseudo-terminal).
+        #[arg(long, value_parser = ["model", "emulator"])]
+        sim_stepper: Option<String>,
     },
     /// Check a configuration file and exit.
     CheckConfig {
@@ -73,6 +77,7 @@ async fn serve(
     port: Option<u16>,
     data_dir: Option<PathBuf>,
     time_scale: Option<f64>,
+    sim_stepper: Option<String>,
 ) -> Result<(), String> {
     let mut cfg = load(&config)?;
     if let Some(p) = port {
@@ -83,6 +88,11 @@ async fn serve(
     }
     if let Some(t) = time_scale {
         cfg.sim.time_scale = t;
+    }
+    match sim_stepper.as_deref() {
+        Some("emulator") => cfg.sim.stepper = sim_hal::SimStepperKind::Emulator,
+        Some(_) => cfg.sim.stepper = sim_hal::SimStepperKind::Model,
+        None => {}
     }
     cfg.validate().map_err(|e| e.to_string())?;
     let addr = SocketAddr::new(cfg.daemon.listen, cfg.daemon.port);
@@ -116,11 +126,12 @@ fn main() -> ExitCode {
             port,
             data_dir,
             time_scale,
+            sim_stepper,
         } => tokio::runtime::Builder::new_multi_thread()
             .enable_all()
             .build()
             .map_err(|e| e.to_string())
-            .and_then(|rt| rt.block_on(serve(config, port, data_dir, time_scale))),
+            .and_then(|rt| rt.block_on(serve(config, port, data_dir, time_scale, sim_stepper))),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -29,6 +29,8 @@ pub enum RunState {
     Aborted,
     /// Ended by a device error.
     Fault,
+    /// Ended because the link to the motion controller was lost.
+    Disconnected,
     /// The daemon died while the run was in progress.
     Interrupted,
 }

@@ -17,8 +17,17 @@ fn assert_error(r: reqwest::blocking::Response, status: u16, mention: &str) {
 
 #[test]
 fn bad_recoat_requests_are_refused_and_nothing_moves() {
+    bad_requests_change_nothing("model");
+}
+
+#[test]
+fn bad_recoat_requests_are_refused_and_nothing_moves_through_the_tinyg_emulator() {
+    bad_requests_change_nothing("emulator");
+}
+
+fn bad_requests_change_nothing(stepper: &str) {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 20.0);
+    let d = Daemon::start_stepper(dir.path(), 20.0, stepper);
     let before = d.wait_status(Duration::from_secs(5), |s| !s["stepper"].is_null());
     let x0 = before["stepper"]["position_mm"].as_f64().unwrap();
     assert_eq!(before["stepper"]["homed"], false);
@@ -98,8 +107,17 @@ fn unknown_ids_and_paths_are_404() {
 
 #[test]
 fn a_second_recoat_conflicts_and_stop_aborts_into_the_safe_state() {
+    conflict_and_stop("model");
+}
+
+#[test]
+fn a_second_recoat_conflicts_and_stop_aborts_into_the_safe_state_through_the_tinyg_emulator() {
+    conflict_and_stop("emulator");
+}
+
+fn conflict_and_stop(stepper: &str) {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 5.0);
+    let d = Daemon::start_stepper(dir.path(), 5.0, stepper);
     let r = d.post_json(
         "/api/v1/recoats",
         &json!({"velocity_mm_s": 10, "layer_um": 80}),

@@ -10,10 +10,19 @@ use recoater::config::Config;
 use serde_json::json;
 
 #[test]
-fn a_recoat_produces_a_consistent_trace() {
+fn a_recoat_produces_a_consistent_trace_on_the_model_axis() {
+    recoat_produces_a_consistent_trace("model");
+}
+
+#[test]
+fn a_recoat_produces_a_consistent_trace_through_the_tinyg_emulator() {
+    recoat_produces_a_consistent_trace("emulator");
+}
+
+fn recoat_produces_a_consistent_trace(stepper: &str) {
     let config = Config::load(&common::default_config()).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 20.0);
+    let d = Daemon::start_stepper(dir.path(), 20.0, stepper);
     let (v, layer) = (100.0, 50.0);
 
     let r = d.post_json(

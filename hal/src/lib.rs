@@ -19,6 +19,7 @@ pub mod clock;
 pub mod piezo;
 pub mod platform;
 pub mod stepper;
+pub mod tinyg;
 
 #[cfg(feature = "contract-tests")]
 pub mod contract;

@@ -102,6 +102,26 @@ impl MachineState {
     }
 }
 
+/// The connection state of a motion controller behind a link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinkState {
+    /// No connection; the driver is trying to reconnect.
+    Disconnected,
+    /// Connected, configuring the controller.
+    Initialising,
+    /// Ready, but the axis must be homed before absolute moves.
+    NeedsHoming,
+    /// Ready and idle.
+    Idle,
+    /// Executing motion.
+    Running,
+    /// In feedhold.
+    Holding,
+    /// Alarm, shutdown or panic: motion refused until cleared.
+    Faulted,
+}
+
 /// A snapshot of the axis.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct StepperStatus {
@@ -215,6 +235,16 @@ pub trait Stepper: ErrorType + Send {
 
     /// Immediate best-effort stop for `Drop` and panic paths: never blocks.
     fn emergency_stop(&mut self);
+
+    /// Clears an alarm so that motion is accepted again. Clearing when
+    /// there is no alarm is not an error.
+    fn clear_alarm(&mut self) -> impl Future<Output = Result<(), Self::Error>> + Send;
+
+    /// The state of the link to the controller, for drivers that have one;
+    /// an in-process axis has no link and reports `None`.
+    fn link(&self) -> Option<LinkState> {
+        None
+    }
 
     /// Polls [`Self::status`] every `poll` of device time until the
     /// controller is idle and returns the final status.

@@ -12,6 +12,7 @@ pub mod flexure;
 pub mod hysteresis;
 pub mod motion;
 pub mod powder;
+pub mod tinyg_emu;
 
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
@@ -30,10 +31,23 @@ use hysteresis::PreisachPlant;
 use motion::Motion;
 use powder::PowderBed;
 
+/// Which front end drives the simulated axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SimStepperKind {
+    /// The in-process [`SimStepper`].
+    #[default]
+    Model,
+    /// The TinyG driver, talking to [`tinyg_emu`] over a pseudo-terminal.
+    Emulator,
+}
+
 /// Settings of the simulation that the real machine does not have.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimParams {
+    /// Which front end drives the axis.
+    pub stepper: SimStepperKind,
     /// Device seconds per wall-clock second.
     pub time_scale: f64,
     /// Seed of the bridge noise.
@@ -68,6 +82,7 @@ pub struct SimParams {
 impl Default for SimParams {
     fn default() -> Self {
         Self {
+            stepper: SimStepperKind::Model,
             time_scale: 1.0,
             seed: 1,
             start_x_mm: 12.0,
@@ -405,6 +420,11 @@ impl Stepper for SimStepper {
         let mut p = self.shared.plant();
         p.motion.feedhold(now);
         p.motion.flush(now);
+    }
+
+    async fn clear_alarm(&mut self) -> Result<(), SimError> {
+        // The in-process axis has no alarm state of its own.
+        Ok(())
     }
 }
 

@@ -301,6 +301,17 @@ impl Motion {
         (x, v, state)
     }
 
+    /// Forgets the homing (a controller reset loses its reference).
+    pub fn clear_homed(&mut self) {
+        self.homed = false;
+    }
+
+    /// Moves in the planner: the one executing plus those queued.
+    pub fn planned(&mut self, now: f64) -> usize {
+        self.advance(now);
+        self.queue.len() + usize::from(self.active(now).is_some())
+    }
+
     /// Whether a homing cycle has completed (as of the last query).
     pub fn homed(&mut self, now: f64) -> bool {
         self.advance(now);

@@ -26,16 +26,23 @@ pub struct Daemon {
 impl Daemon {
     /// Starts `recoater serve` with the default config on port 0.
     pub fn start(data_dir: &Path, time_scale: f64) -> Self {
-        Self::start_with(&default_config(), data_dir, time_scale)
+        Self::start_with(&default_config(), data_dir, time_scale, "model")
     }
 
-    pub fn start_with(config: &Path, data_dir: &Path, time_scale: f64) -> Self {
+    /// Starts the daemon with the axis behind `stepper` (`model` or
+    /// `emulator`).
+    pub fn start_stepper(data_dir: &Path, time_scale: f64, stepper: &str) -> Self {
+        Self::start_with(&default_config(), data_dir, time_scale, stepper)
+    }
+
+    pub fn start_with(config: &Path, data_dir: &Path, time_scale: f64, stepper: &str) -> Self {
         let mut child = Command::new(env!("CARGO_BIN_EXE_recoater"))
             .args(["serve", "--config"])
             .arg(config)
             .args(["--port", "0", "--data-dir"])
             .arg(data_dir)
             .args(["--time-scale", &time_scale.to_string()])
+            .args(["--sim-stepper", stepper])
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())

@@ -1,0 +1,599 @@
+//! A TinyG on a pseudo-terminal: the board's JSON protocol over a real
+//! serial device path, driving the simulated machine's axis.
+//!
+//! Bytes written by the host arrive at the emulated baud rate into a
+//! 254-byte receive buffer that drops what does not fit; realtime characters
+//! act on arrival; complete lines are parsed while the planner (28 moves)
+//! has room. Status reports follow the configured fields and interval.
+//! Tests inject faults through [`TinygEmulator::inject`].
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use hal::stepper::MachineState;
+use hal::tinyg::protocol::{FEEDHOLD, Family, QUEUE_FLUSH, RESET, RESUME};
+use serde_json::{Map, Value, json};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::sync::mpsc;
+use tokio_serial::{SerialPort, SerialStream};
+
+use crate::SimMachine;
+
+/// Settings of the emulated board.
+#[derive(Debug, Clone)]
+pub struct EmulatorConfig {
+    /// Where the symlink to the current pseudo-terminal is kept (the path
+    /// the driver opens; it survives link drops like a udev name).
+    pub link_path: PathBuf,
+    /// Emulated line rate, baud (10 bits per byte).
+    pub baud: u32,
+    /// Receive buffer size, bytes.
+    pub rx_buffer: usize,
+    /// Planner queue length, moves.
+    pub planner_slots: usize,
+    /// Firmware build reported.
+    pub firmware_build: f64,
+    /// Fastest feed (for G0), mm/s.
+    pub max_feed_mm_s: f64,
+}
+
+impl EmulatorConfig {
+    /// A TinyG v8 at 115200 baud behind `link_path`.
+    pub fn new(link_path: impl Into<PathBuf>) -> Self {
+        Self {
+            link_path: link_path.into(),
+            baud: 115_200,
+            rx_buffer: 254,
+            planner_slots: 28,
+            firmware_build: 440.20,
+            max_feed_mm_s: 150.0,
+        }
+    }
+}
+
+/// A fault to inject.
+#[derive(Debug, Clone)]
+pub enum Fault {
+    /// Close the pseudo-terminal (as an unplugged cable) and bring up a new
+    /// one behind the same path after `down_for`.
+    DropLink {
+        /// How long the link stays down.
+        down_for: Duration,
+    },
+    /// While true, process lines but send no responses (status, queue and
+    /// exception reports continue).
+    StallResponses(bool),
+    /// Lose the next line received (as if corrupted in transit).
+    DropNextLine,
+    /// Garble the next response.
+    CorruptNextResponse,
+    /// Enter the alarm state with this message.
+    Alarm(String),
+}
+
+/// Counters of the emulated board.
+#[derive(Debug, Default)]
+pub struct EmulatorStats {
+    /// Bytes read from the host.
+    pub bytes_in: AtomicU64,
+    /// Bytes dropped because the receive buffer was full.
+    pub dropped_bytes: AtomicU64,
+    /// Lines parsed.
+    pub lines: AtomicU64,
+    /// Motion commands accepted into the planner (homing included).
+    pub moves: AtomicU64,
+    /// Realtime characters acted on.
+    pub realtime: AtomicU64,
+    /// Responses suppressed by a stall.
+    pub suppressed: AtomicU64,
+    /// Device time the planner spent empty between accepted moves, µs.
+    pub starved_us: AtomicU64,
+}
+
+/// A running emulator; dropping it removes the device link.
+pub struct TinygEmulator {
+    ctl: mpsc::UnboundedSender<Fault>,
+    stats: Arc<EmulatorStats>,
+    path: PathBuf,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Drop for TinygEmulator {
+    fn drop(&mut self) {
+        self.task.abort();
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+impl TinygEmulator {
+    /// The device path the driver should open.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> &EmulatorStats {
+        &self.stats
+    }
+
+    /// Injects a fault.
+    pub fn inject(&self, fault: Fault) {
+        let _ = self.ctl.send(fault);
+    }
+}
+
+fn open_pty(link: &Path) -> std::io::Result<(SerialStream, SerialStream)> {
+    let (master, slave) = SerialStream::pair().map_err(std::io::Error::other)?;
+    let name = slave
+        .name()
+        .ok_or_else(|| std::io::Error::other("pseudo-terminal has no name"))?;
+    let _ = std::fs::remove_file(link);
+    std::os::unix::fs::symlink(&name, link)?;
+    Ok((master, slave))
+}
+
+impl SimMachine {
+    /// Starts a TinyG emulator that drives this machine's axis.
+    ///
+    /// # Errors
+    /// If the pseudo-terminal or its link cannot be created.
+    pub fn tinyg_emulator(&self, cfg: EmulatorConfig) -> std::io::Result<TinygEmulator> {
+        let (master, slave) = open_pty(&cfg.link_path)?;
+        let (ctl, ctl_rx) = mpsc::unbounded_channel();
+        let stats = Arc::new(EmulatorStats::default());
+        let path = cfg.link_path.clone();
+        let now = self.shared.now();
+        let emu = Emu {
+            machine: self.clone(),
+            cfg,
+            stats: Arc::clone(&stats),
+            wire: VecDeque::new(),
+            rx: VecDeque::new(),
+            credit: 0.0,
+            last_dev: now,
+            sr_fields: vec!["posx".into(), "vel".into(), "stat".into()],
+            si_ms: 100,
+            qv: false,
+            last_sr: f64::NEG_INFINITY,
+            last_stat: None,
+            last_report: None,
+            last_qr: None,
+            line_n: 0,
+            alarm: None,
+            stall: false,
+            drop_next_line: false,
+            corrupt_next: false,
+            out: Vec::new(),
+            idle_since: Some(now),
+        };
+        let task = tokio::spawn(emu.run(master, slave, ctl_rx));
+        Ok(TinygEmulator {
+            ctl,
+            stats,
+            path,
+            task,
+        })
+    }
+}
+
+struct Emu {
+    machine: SimMachine,
+    cfg: EmulatorConfig,
+    stats: Arc<EmulatorStats>,
+    wire: VecDeque<u8>,
+    rx: VecDeque<u8>,
+    credit: f64,
+    last_dev: f64,
+    sr_fields: Vec<String>,
+    si_ms: u64,
+    qv: bool,
+    last_sr: f64,
+    last_stat: Option<u64>,
+    last_report: Option<Value>,
+    last_qr: Option<usize>,
+    line_n: u64,
+    alarm: Option<String>,
+    stall: bool,
+    drop_next_line: bool,
+    corrupt_next: bool,
+    out: Vec<u8>,
+    idle_since: Option<f64>,
+}
+
+const ALARM_STATUS: u64 = 204;
+
+impl Emu {
+    async fn run(
+        mut self,
+        mut master: SerialStream,
+        mut slave: SerialStream,
+        mut ctl: mpsc::UnboundedReceiver<Fault>,
+    ) {
+        self.banner();
+        let mut tick = tokio::time::interval(Duration::from_millis(1));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut buf = [0u8; 1024];
+        loop {
+            tokio::select! {
+                r = master.read(&mut buf) => match r {
+                    Ok(n) if n > 0 => {
+                        self.stats.bytes_in.fetch_add(n as u64, Ordering::Relaxed);
+                        self.wire.extend(&buf[..n]);
+                    }
+                    // No reader on the other side for now; try again shortly.
+                    _ => tokio::time::sleep(Duration::from_millis(5)).await,
+                },
+                f = ctl.recv() => match f {
+                    None => return,
+                    Some(Fault::DropLink { down_for }) => {
+                        drop(master);
+                        drop(slave);
+                        let _ = std::fs::remove_file(&self.cfg.link_path);
+                        self.wire.clear();
+                        self.rx.clear();
+                        tokio::time::sleep(down_for).await;
+                        match open_pty(&self.cfg.link_path) {
+                            Ok((m, s)) => {
+                                master = m;
+                                slave = s;
+                            }
+                            Err(e) => {
+                                tracing::error!("emulator cannot reopen its link: {e}");
+                                return;
+                            }
+                        }
+                    }
+                    Some(f) => self.fault(f),
+                },
+                _ = tick.tick() => self.step(),
+            }
+            let _ = &slave;
+            if !self.out.is_empty() {
+                let bytes = std::mem::take(&mut self.out);
+                let _ = master.write_all(&bytes).await;
+            }
+        }
+    }
+
+    fn now(&self) -> f64 {
+        self.machine.shared.now()
+    }
+
+    fn fault(&mut self, f: Fault) {
+        match f {
+            Fault::StallResponses(on) => self.stall = on,
+            Fault::DropNextLine => self.drop_next_line = true,
+            Fault::CorruptNextResponse => self.corrupt_next = true,
+            Fault::Alarm(msg) => {
+                let now = self.now();
+                {
+                    let mut p = self.machine.shared.plant();
+                    p.motion.feedhold(now);
+                    p.motion.flush(now);
+                }
+                self.emit(
+                    &json!({"er": {"fb": self.cfg.firmware_build, "st": ALARM_STATUS, "msg": msg}}),
+                );
+                self.alarm = Some(msg);
+            }
+            Fault::DropLink { .. } => {}
+        }
+    }
+
+    fn banner(&mut self) {
+        let fb = self.cfg.firmware_build;
+        self.respond(
+            json!({"fv": 0.97, "fb": fb, "hp": 1, "hv": 8, "id": "emulator", "msg": "SYSTEM READY"}),
+            0,
+            0,
+        );
+    }
+
+    fn emit(&mut self, v: &Value) {
+        if self.stall && v.get("r").is_some() {
+            self.stats.suppressed.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        let mut line = v.to_string().into_bytes();
+        if std::mem::take(&mut self.corrupt_next) {
+            line.truncate(line.len() / 2);
+            line.insert(0, b'#');
+        }
+        self.out.extend_from_slice(&line);
+        self.out.push(b'\n');
+    }
+
+    fn respond(&mut self, body: Value, status: u64, bytes: usize) {
+        self.emit(&json!({"r": body, "f": [1, status, bytes]}));
+    }
+
+    fn state(&mut self, now: f64) -> (f64, f64, MachineState) {
+        let (x, v, s) = self.machine.shared.plant().motion.status(now);
+        let s = if self.alarm.is_some() {
+            MachineState::Alarm
+        } else {
+            s
+        };
+        (x, v, s)
+    }
+
+    fn step(&mut self) {
+        let now = self.now();
+        self.credit += (now - self.last_dev) * f64::from(self.cfg.baud) / 10.0;
+        self.last_dev = now;
+        while self.credit >= 1.0 {
+            let Some(b) = self.wire.pop_front() else {
+                break;
+            };
+            self.credit -= 1.0;
+            self.on_byte(b, now);
+        }
+        if self.wire.is_empty() {
+            self.credit = self.credit.min(1.0);
+        }
+        self.parse(now);
+        self.reports(now);
+    }
+
+    fn on_byte(&mut self, b: u8, now: f64) {
+        let realtime = matches!(b, FEEDHOLD | RESUME | QUEUE_FLUSH | RESET);
+        if realtime {
+            self.stats.realtime.fetch_add(1, Ordering::Relaxed);
+        }
+        match b {
+            FEEDHOLD => self.machine.shared.plant().motion.feedhold(now),
+            RESUME => self.machine.shared.plant().motion.resume(now),
+            QUEUE_FLUSH => {
+                let mut p = self.machine.shared.plant();
+                if p.motion.status(now).2 == MachineState::Hold {
+                    p.motion.flush(now);
+                }
+            }
+            RESET => self.reset(now),
+            _ => {
+                if self.rx.len() < self.cfg.rx_buffer {
+                    self.rx.push_back(b);
+                    if b == b'\n' || b == b'\r' {
+                        self.parse(now);
+                    }
+                } else {
+                    self.stats.dropped_bytes.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+    }
+
+    fn reset(&mut self, now: f64) {
+        {
+            let mut p = self.machine.shared.plant();
+            p.motion.feedhold(now);
+            p.motion.flush(now);
+            p.motion.clear_homed();
+        }
+        self.rx.clear();
+        self.wire.clear();
+        self.line_n = 0;
+        self.alarm = None;
+        self.last_stat = None;
+        self.last_report = None;
+        self.banner();
+    }
+
+    fn parse(&mut self, now: f64) {
+        loop {
+            let Some(end) = self.rx.iter().position(|&b| b == b'\n' || b == b'\r') else {
+                return;
+            };
+            let line: String = self.rx.iter().take(end).map(|&b| b as char).collect();
+            let upper = line.to_ascii_uppercase();
+            let is_motion = !upper.starts_with('{')
+                && (upper.contains("G1") || upper.contains("G0") || upper.contains("G28"));
+            if is_motion {
+                let planned = self.machine.shared.plant().motion.planned(now);
+                if planned >= self.cfg.planner_slots {
+                    return;
+                }
+            }
+            self.rx.drain(..=end);
+            let trimmed = line.trim();
+            if trimmed.is_empty() {
+                continue;
+            }
+            self.stats.lines.fetch_add(1, Ordering::Relaxed);
+            if std::mem::take(&mut self.drop_next_line) {
+                continue;
+            }
+            self.handle_line(trimmed, end + 1, now);
+        }
+    }
+
+    fn handle_line(&mut self, line: &str, bytes: usize, now: f64) {
+        if !line.starts_with('{') {
+            let (body, status) = self.gcode(line, now);
+            self.respond(body, status, bytes);
+            return;
+        }
+        let Ok(Value::Object(req)) = serde_json::from_str::<Value>(line) else {
+            self.respond(json!({"msg": "JSON syntax error"}), 108, bytes);
+            return;
+        };
+        let mut body = Map::new();
+        let mut status = 0;
+        for (k, v) in req {
+            let key = k.to_ascii_lowercase();
+            let answer = match key.as_str() {
+                "ej" => Some(json!(1)),
+                "fb" => Some(json!(self.cfg.firmware_build)),
+                "fv" => Some(json!(0.97)),
+                "homx" => {
+                    let homed = self.machine.shared.plant().motion.homed(now);
+                    Some(json!(u8::from(homed)))
+                }
+                "clear" => {
+                    self.alarm = None;
+                    Some(Value::Null)
+                }
+                "sv" => Some(json!(1)),
+                "si" => {
+                    if let Some(ms) = v.as_u64() {
+                        self.si_ms = ms.clamp(50, 10_000);
+                    }
+                    Some(json!(self.si_ms))
+                }
+                "qv" => {
+                    if let Some(q) = v.as_u64() {
+                        self.qv = q > 0;
+                    }
+                    Some(json!(u8::from(self.qv)))
+                }
+                "sr" => match v {
+                    Value::Object(fields) => {
+                        self.sr_fields = fields
+                            .iter()
+                            .filter(|(_, on)| on.as_bool().unwrap_or(false))
+                            .map(|(f, _)| f.to_ascii_lowercase())
+                            .collect();
+                        Some(Value::Object(fields))
+                    }
+                    _ => Some(self.report(now)),
+                },
+                "gc" => {
+                    let (b, st) = self.gcode(v.as_str().unwrap_or(""), now);
+                    status = st;
+                    Some(b)
+                }
+                _ => None,
+            };
+            match answer {
+                Some(a) => {
+                    body.insert(key, a);
+                }
+                None => {
+                    status = 100;
+                    body.insert("msg".into(), json!(format!("unrecognized command {key}")));
+                }
+            }
+        }
+        self.respond(Value::Object(body), status, bytes);
+    }
+
+    /// Executes a G-code block; returns the response body and status.
+    fn gcode(&mut self, line: &str, now: f64) -> (Value, u64) {
+        let upper = line.to_ascii_uppercase();
+        let mut words = Vec::new();
+        let mut chars = upper.chars().filter(|c| !c.is_whitespace()).peekable();
+        while let Some(c) = chars.next() {
+            if !c.is_ascii_alphabetic() {
+                return (json!({"msg": format!("bad G-code {line:?}")}), 130);
+            }
+            let mut num = String::new();
+            while let Some(&d) = chars.peek() {
+                if d.is_ascii_digit() || d == '.' || d == '-' || d == '+' {
+                    num.push(d);
+                    chars.next();
+                } else {
+                    break;
+                }
+            }
+            let Ok(v) = num.parse::<f64>() else {
+                return (json!({"msg": format!("bad number in {line:?}")}), 130);
+            };
+            words.push((c, v));
+        }
+        let get = |l: char| words.iter().find(|(c, _)| *c == l).map(|&(_, v)| v);
+        let n = get('N').map(|v| v as u64);
+        let gs: Vec<f64> = words
+            .iter()
+            .filter(|(c, _)| *c == 'G')
+            .map(|&(_, v)| v)
+            .collect();
+        let motion = gs
+            .iter()
+            .any(|&g| g == 0.0 || g == 1.0 || (g - 28.2).abs() < 1e-9);
+        if motion && self.alarm.is_some() {
+            return (json!({"msg": "machine is alarmed"}), 203);
+        }
+        for g in &gs {
+            let homing = (g - 28.2).abs() < 1e-9;
+            if homing {
+                self.machine.shared.plant().motion.queue_home(now);
+            } else if *g == 0.0 || *g == 1.0 {
+                let Some(x) = get('X') else {
+                    continue;
+                };
+                let feed = if *g == 0.0 {
+                    self.cfg.max_feed_mm_s
+                } else {
+                    match get('F') {
+                        Some(f) if f > 0.0 => f / 60.0,
+                        _ => return (json!({"msg": "feed rate missing"}), 134),
+                    }
+                };
+                self.machine.shared.plant().motion.queue_move(now, x, feed);
+            } else if *g != 21.0 && *g != 90.0 {
+                return (json!({"msg": format!("unsupported G{g}")}), 131);
+            }
+            if homing || *g == 0.0 || *g == 1.0 {
+                self.stats.moves.fetch_add(1, Ordering::Relaxed);
+                if let Some(idle) = self.idle_since.take() {
+                    let us = ((now - idle).max(0.0) * 1e6) as u64;
+                    self.stats.starved_us.fetch_add(us, Ordering::Relaxed);
+                }
+                if let Some(n) = n {
+                    self.line_n = n;
+                }
+            }
+        }
+        (json!({}), 0)
+    }
+
+    fn report(&mut self, now: f64) -> Value {
+        let (x, v, s) = self.state(now);
+        let mut o = Map::new();
+        for f in self.sr_fields.clone() {
+            let val = match f.as_str() {
+                "posx" => json!((x * 1e4).round() / 1e4),
+                "vel" => json!(((v * 60.0).abs() * 1e3).round() / 1e3),
+                "stat" => json!(Family::TinyG.code(s)),
+                "line" => json!(self.line_n),
+                _ => continue,
+            };
+            o.insert(f, val);
+        }
+        Value::Object(o)
+    }
+
+    fn reports(&mut self, now: f64) {
+        let (_, _, s) = self.state(now);
+        if s.is_moving() || s == MachineState::Hold {
+            self.idle_since = None;
+        } else if self.idle_since.is_none() {
+            self.idle_since = Some(now);
+        }
+        // Filtered reports: sent when the state changes, otherwise at most
+        // every interval and only if a reported value changed.
+        let code = Family::TinyG.code(s);
+        let changed = self.last_stat != Some(code);
+        let due = now - self.last_sr >= self.si_ms as f64 / 1000.0;
+        if changed || due {
+            let r = self.report(now);
+            if changed || self.last_report.as_ref() != Some(&r) {
+                self.emit(&json!({ "sr": r }));
+                self.last_report = Some(r);
+                self.last_sr = now;
+                self.last_stat = Some(code);
+            }
+        }
+        if self.qv {
+            let planned = self.machine.shared.plant().motion.planned(now);
+            if self.last_qr != Some(planned) {
+                self.last_qr = Some(planned);
+                let free = self.cfg.planner_slots.saturating_sub(planned);
+                self.emit(&json!({ "qr": free }));
+            }
+        }
+    }
+}

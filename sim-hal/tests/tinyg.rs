@@ -1,0 +1,321 @@
+//! The TinyG driver against the emulator, through a real pseudo-terminal:
+//! the HAL contract, the motion commands, and the fault cases.
+
+use std::time::Duration;
+
+use hal::Clock;
+use hal::contract::Fixture;
+use hal::stepper::{self, AxisLimits, LinkState, MachineState, Stepper};
+use hal::tinyg::{TinyG, TinygSettings};
+use sim_hal::tinyg_emu::{EmulatorConfig, Fault, TinygEmulator};
+use sim_hal::{MachineSpec, SimMachine, SimParams};
+
+const LIMITS: AxisLimits = AxisLimits {
+    min_mm: 0.0,
+    max_mm: 320.0,
+    max_feed_mm_s: 150.0,
+};
+
+struct Rig {
+    machine: SimMachine,
+    emu: TinygEmulator,
+    driver: TinyG,
+    _dir: tempfile::TempDir,
+}
+
+async fn rig(time_scale: f64) -> Rig {
+    let spec = MachineSpec {
+        axis: LIMITS,
+        piezo: hal::piezo::PiezoLimits {
+            min_v: 0.0,
+            max_v: 10.0,
+            slew_v_per_s: 50.0,
+            amplifier_gain: 15.0,
+        },
+        sample_rate: hal::bridge::SampleRate::from_divisor(5).unwrap(),
+        stroke_left_um: 63.8,
+        stroke_right_um: 72.5,
+    };
+    let machine = SimMachine::new(
+        spec,
+        SimParams {
+            time_scale,
+            ..SimParams::default()
+        },
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let emu = machine
+        .tinyg_emulator(EmulatorConfig::new(dir.path().join("tinyg")))
+        .unwrap();
+    let driver = TinyG::start(TinygSettings::new(emu.path(), LIMITS), machine.clock());
+    driver.wait_connected(Duration::from_secs(5)).await.unwrap();
+    Rig {
+        machine,
+        emu,
+        driver,
+        _dir: dir,
+    }
+}
+
+async fn contract_fixture() -> Fixture<TinyG> {
+    let r = rig(10.0).await;
+    let clock = r.machine.clock();
+    Fixture {
+        device: r.driver,
+        clock,
+        guard: Box::new((r.machine, r.emu, r._dir)),
+    }
+}
+
+mod contract {
+    use super::*;
+    hal::stepper_contract_tests!(contract_fixture());
+}
+
+const POLL: Duration = Duration::from_millis(5);
+
+async fn home(r: &mut Rig) {
+    r.driver.home().await.unwrap();
+    let clock = r.machine.clock();
+    let st = r.driver.wait_until_idle(&clock, POLL).await.unwrap();
+    // The homed flag is read back from the board after the cycle.
+    for _ in 0..200 {
+        if r.driver.status().await.unwrap().homed {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(r.driver.status().await.unwrap().homed, "{st:?}");
+}
+
+async fn settle(r: &mut Rig) -> stepper::StepperStatus {
+    let clock = r.machine.clock();
+    // Wait for the report that follows the end of motion.
+    clock.sleep(Duration::from_millis(150)).await;
+    r.driver.wait_until_idle(&clock, POLL).await.unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connect_reads_the_firmware_and_needs_homing() {
+    let r = rig(10.0).await;
+    assert_eq!(r.driver.firmware_build(), 440.20);
+    assert_eq!(r.driver.link(), Some(LinkState::NeedsHoming));
+    assert_eq!(
+        r.emu
+            .stats()
+            .dropped_bytes
+            .load(std::sync::atomic::Ordering::Relaxed),
+        0
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn home_move_hold_resume_flush_and_reset() {
+    let mut r = rig(10.0).await;
+    home(&mut r).await;
+    assert_eq!(r.driver.link(), Some(LinkState::Idle));
+    r.driver.move_to(100.0, 100.0).await.unwrap();
+    let st = settle(&mut r).await;
+    assert!((st.position_mm - 100.0).abs() < 1e-3, "{st:?}");
+    assert!((r.machine.probe().x_mm - 100.0).abs() < 1e-9);
+
+    // Feedhold mid-move stops short; resume completes the move.
+    r.driver.move_to(300.0, 100.0).await.unwrap();
+    r.machine.clock().sleep(Duration::from_millis(600)).await;
+    r.driver.feedhold().await.unwrap();
+    r.machine.clock().sleep(Duration::from_millis(400)).await;
+    let held = r.driver.status().await.unwrap();
+    assert_eq!(held.state, MachineState::Hold);
+    assert!(
+        held.position_mm > 110.0 && held.position_mm < 290.0,
+        "{held:?}"
+    );
+    assert_eq!(r.driver.link(), Some(LinkState::Holding));
+    r.driver.resume().await.unwrap();
+    let st = settle(&mut r).await;
+    assert!((st.position_mm - 300.0).abs() < 1e-3, "{st:?}");
+
+    // Feedhold then flush: the axis stays where it stopped.
+    r.driver.move_to(10.0, 100.0).await.unwrap();
+    r.machine.clock().sleep(Duration::from_millis(500)).await;
+    r.driver.feedhold().await.unwrap();
+    r.machine.clock().sleep(Duration::from_millis(300)).await;
+    r.driver.flush_queue().await.unwrap();
+    let st = settle(&mut r).await;
+    assert!(st.position_mm > 50.0 && st.position_mm < 290.0, "{st:?}");
+    assert!((r.machine.probe().x_mm - st.position_mm).abs() < 1e-3);
+
+    // Reset: the board restarts and must be homed again.
+    r.driver.reset().unwrap();
+    for _ in 0..400 {
+        if r.driver.link() == Some(LinkState::NeedsHoming) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert_eq!(r.driver.link(), Some(LinkState::NeedsHoming));
+    let e = r.driver.move_to(20.0, 50.0).await.unwrap_err();
+    assert_eq!(stepper::Error::kind(&e), stepper::ErrorKind::NotHomed);
+    let stats = r.emu.stats();
+    assert_eq!(
+        stats
+            .dropped_bytes
+            .load(std::sync::atomic::Ordering::Relaxed),
+        0
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dropped_link_is_detected_and_reconnects_without_motion() {
+    let mut r = rig(5.0).await;
+    home(&mut r).await;
+    r.driver.move_to(300.0, 50.0).await.unwrap();
+    r.machine.clock().sleep(Duration::from_millis(500)).await;
+    let t0 = std::time::Instant::now();
+    r.emu.inject(Fault::DropLink {
+        down_for: Duration::from_millis(300),
+    });
+    loop {
+        match r.driver.status().await {
+            Err(e) => {
+                assert_eq!(
+                    stepper::Error::kind(&e),
+                    stepper::ErrorKind::Disconnected,
+                    "{e}"
+                );
+                break;
+            }
+            Ok(_) => assert!(
+                t0.elapsed() < Duration::from_secs(1),
+                "not detected within 1 s"
+            ),
+        }
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    assert!(t0.elapsed() < Duration::from_secs(1));
+    assert_eq!(r.driver.link(), Some(LinkState::Disconnected));
+    let e = r.driver.move_to(10.0, 10.0).await.unwrap_err();
+    assert_eq!(stepper::Error::kind(&e), stepper::ErrorKind::Disconnected);
+
+    r.driver
+        .wait_connected(Duration::from_secs(5))
+        .await
+        .unwrap();
+    // The driver stopped the motion left over from the old connection and
+    // starts none by itself.
+    let clock = r.machine.clock();
+    clock.sleep(Duration::from_millis(800)).await;
+    let a = r.machine.probe();
+    clock.sleep(Duration::from_millis(500)).await;
+    let b = r.machine.probe();
+    assert_eq!(a.x_mm, b.x_mm, "no motion after reconnect");
+    assert!(b.x_mm < 300.0);
+    let st = r.driver.status().await.unwrap();
+    assert!(st.homed, "homing survives a link drop without reset");
+    r.driver.move_to(40.0, 100.0).await.unwrap();
+    let st = settle(&mut r).await;
+    assert!((st.position_mm - 40.0).abs() < 1e-3);
+}
+
+fn moves(r: &Rig) -> u64 {
+    r.emu
+        .stats()
+        .moves
+        .load(std::sync::atomic::Ordering::Relaxed)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stalled_responses_resync_without_duplicating_a_move() {
+    let mut r = rig(10.0).await;
+    home(&mut r).await;
+    let before = moves(&r);
+    r.emu.inject(Fault::StallResponses(true));
+    let clock = r.machine.clock();
+    let mut d = r.driver;
+    let mover = tokio::spawn(async move {
+        let res = d.move_to(30.0, 150.0).await;
+        (d, res)
+    });
+    // The move runs although its response never comes.
+    clock.sleep(Duration::from_millis(600)).await;
+    r.emu.inject(Fault::StallResponses(false));
+    let (d, res) = mover.await.unwrap();
+    r.driver = d;
+    res.unwrap();
+    let st = settle(&mut r).await;
+    assert!((st.position_mm - 30.0).abs() < 1e-3, "{st:?}");
+    assert_eq!(moves(&r) - before, 1, "the move ran exactly once");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_line_is_resent_once() {
+    let mut r = rig(10.0).await;
+    home(&mut r).await;
+    let before = moves(&r);
+    r.emu.inject(Fault::DropNextLine);
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    r.driver.move_to(25.0, 150.0).await.unwrap();
+    let st = settle(&mut r).await;
+    assert!((st.position_mm - 25.0).abs() < 1e-3, "{st:?}");
+    assert_eq!(moves(&r) - before, 1);
+    // A corrupted response is skipped, and the exchange recovers too.
+    r.emu.inject(Fault::CorruptNextResponse);
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    r.driver.move_to(35.0, 150.0).await.unwrap();
+    let st = settle(&mut r).await;
+    assert!((st.position_mm - 35.0).abs() < 1e-3, "{st:?}");
+    assert_eq!(moves(&r) - before, 2);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_alarm_is_a_typed_error_until_cleared() {
+    let mut r = rig(10.0).await;
+    home(&mut r).await;
+    r.emu.inject(Fault::Alarm("Limit switch hit".into()));
+    let clock = r.machine.clock();
+    for _ in 0..200 {
+        if r.driver.link() == Some(LinkState::Faulted) {
+            break;
+        }
+        clock.sleep(Duration::from_millis(10)).await;
+    }
+    assert_eq!(r.driver.status().await.unwrap().state, MachineState::Alarm);
+    let e = r.driver.move_to(50.0, 50.0).await.unwrap_err();
+    assert_eq!(stepper::Error::kind(&e), stepper::ErrorKind::Alarm);
+    let msg = e.to_string();
+    assert!(
+        msg.contains("204") && msg.contains("Limit switch hit"),
+        "{msg}"
+    );
+    r.driver.clear_alarm().await.unwrap();
+    for _ in 0..200 {
+        if r.driver.link() == Some(LinkState::Idle) {
+            break;
+        }
+        clock.sleep(Duration::from_millis(10)).await;
+    }
+    r.driver.move_to(50.0, 150.0).await.unwrap();
+    let st = settle(&mut r).await;
+    assert!((st.position_mm - 50.0).abs() < 1e-3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn streaming_many_short_moves_never_overruns_the_buffer() {
+    let mut r = rig(10.0).await;
+    home(&mut r).await;
+    let mut x = 0.0;
+    for i in 0..200 {
+        x = 1.0 + (i % 20) as f64 * 0.5;
+        r.driver.move_to(x, 150.0).await.unwrap();
+    }
+    let st = settle(&mut r).await;
+    assert!((st.position_mm - x).abs() < 1e-3);
+    assert_eq!(
+        r.emu
+            .stats()
+            .dropped_bytes
+            .load(std::sync::atomic::Ordering::Relaxed),
+        0
+    );
+    let _ = Clock::real();
+}
