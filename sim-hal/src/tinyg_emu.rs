@@ -91,6 +91,9 @@ pub struct EmulatorStats {
     pub suppressed: AtomicU64,
     /// Device time the planner spent empty between accepted moves, µs.
     pub starved_us: AtomicU64,
+    /// Wall-clock instant at which the last feedhold byte was read from
+    /// the line (before the emulated wire delay).
+    pub last_feedhold_read: std::sync::Mutex<Option<std::time::Instant>>,
 }
 
 /// A running emulator; dropping it removes the device link.
@@ -220,6 +223,10 @@ impl Emu {
             tokio::select! {
                 r = master.read(&mut buf) => match r {
                     Ok(n) if n > 0 => {
+                        if buf[..n].contains(&FEEDHOLD) {
+                            *self.stats.last_feedhold_read.lock().unwrap_or_else(|e| e.into_inner()) =
+                                Some(std::time::Instant::now());
+                        }
                         self.stats.bytes_in.fetch_add(n as u64, Ordering::Relaxed);
                         self.wire.extend(&buf[..n]);
                     }

@@ -342,6 +342,45 @@ impl TinyG {
             .map_err(|_| TinygError::Disconnected("driver stopped".into()))?
     }
 
+    /// Queues a move without waiting for the board to accept it, so that a
+    /// caller can stream moves with the driver's flow control keeping the
+    /// line full. The returned future resolves when the board accepted it.
+    ///
+    /// # Errors
+    /// The same refusals as [`Stepper::move_to`], before anything is sent.
+    pub async fn submit_move(
+        &self,
+        x_mm: f64,
+        feed_mm_s: f64,
+    ) -> Result<impl std::future::Future<Output = Result<(), TinygError>> + Send + use<>, TinygError>
+    {
+        self.settings.limits.check_move(x_mm, feed_mm_s)?;
+        let k = self.ready()?;
+        if k.state.is_fault() {
+            return Err(Self::alarm_error(&k));
+        }
+        if !k.homed {
+            return Err(TinygError::NotHomed);
+        }
+        let n = self.shared.next_n.fetch_add(1, Ordering::Relaxed);
+        let text = protocol::move_line(n, x_mm, feed_mm_s);
+        protocol::check_line(&text)?;
+        let (reply, rx) = oneshot::channel();
+        self.req
+            .send(Req::Line {
+                text,
+                move_n: Some(n),
+                reply,
+            })
+            .await
+            .map_err(|_| TinygError::Disconnected("driver stopped".into()))?;
+        Ok(async move {
+            rx.await
+                .map_err(|_| TinygError::Disconnected("driver stopped".into()))?
+                .map(|_| ())
+        })
+    }
+
     /// Sends a JSON command line and returns the `r` body of the response.
     ///
     /// # Errors
@@ -401,18 +440,7 @@ impl Stepper for TinyG {
     }
 
     async fn move_to(&mut self, x_mm: f64, feed_mm_s: f64) -> Result<(), TinygError> {
-        self.settings.limits.check_move(x_mm, feed_mm_s)?;
-        let k = self.ready()?;
-        if k.state.is_fault() {
-            return Err(Self::alarm_error(&k));
-        }
-        if !k.homed {
-            return Err(TinygError::NotHomed);
-        }
-        let n = self.shared.next_n.fetch_add(1, Ordering::Relaxed);
-        self.send_line(protocol::move_line(n, x_mm, feed_mm_s), Some(n))
-            .await
-            .map(|_| ())
+        self.submit_move(x_mm, feed_mm_s).await?.await
     }
 
     async fn feedhold(&mut self) -> Result<(), TinygError> {
@@ -647,7 +675,10 @@ impl Actor {
                         wr.write_all(&bytes).await
                     }
                 };
-                if r.is_err() || wr.flush().await.is_err() {
+                // No flush: on a serial port it is tcdrain(), which blocks
+                // until the bytes are on the wire; write() has handed them
+                // to the kernel already.
+                if r.is_err() {
                     return;
                 }
             }
