@@ -71,9 +71,21 @@ async fn setup_and_run(rt: &tokio::runtime::Runtime) {
     let lat_ms = std::thread::scope(|sc| {
         sc.spawn(|| {
             let mut lat_ms = Vec::with_capacity(1000);
+            let mut written_ms = Vec::with_capacity(1000);
             for _ in 0..1000 {
                 let t0 = Instant::now();
                 handle.block_on(driver.feedhold()).unwrap();
+                let written = loop {
+                    if let Some(w) = driver.last_feedhold_written().filter(|w| *w >= t0) {
+                        break w;
+                    }
+                    std::hint::spin_loop();
+                    assert!(
+                        t0.elapsed() < Duration::from_secs(1),
+                        "feedhold never written"
+                    );
+                };
+                written_ms.push((written - t0).as_secs_f64() * 1e3);
                 let seen = loop {
                     let s = *stats.last_feedhold_read.lock().unwrap();
                     if let Some(s) = s.filter(|s| *s >= t0) {
@@ -89,15 +101,23 @@ async fn setup_and_run(rt: &tokio::runtime::Runtime) {
                 handle.block_on(driver.resume()).unwrap();
                 std::thread::sleep(Duration::from_millis(2));
             }
-            lat_ms
+            (written_ms, lat_ms)
         })
         .join()
         .unwrap()
     });
-    let mut lat_ms = lat_ms;
+    let (mut written_ms, mut lat_ms) = lat_ms;
+    written_ms.sort_by(f64::total_cmp);
+    println!(
+        "abort latency to `!` written on the port, {} trials: median {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+        written_ms.len(),
+        percentile(&written_ms, 0.5),
+        percentile(&written_ms, 0.99),
+        written_ms[written_ms.len() - 1]
+    );
     lat_ms.sort_by(f64::total_cmp);
     println!(
-        "abort latency over {} trials: median {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+        "abort latency to `!` read by the board (pty transit included), {} trials: median {:.3} ms, p99 {:.3} ms, max {:.3} ms",
         lat_ms.len(),
         percentile(&lat_ms, 0.5),
         percentile(&lat_ms, 0.99),

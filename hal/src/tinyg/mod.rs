@@ -200,6 +200,8 @@ enum Out {
 
 struct Shared {
     known: Mutex<Known>,
+    /// When the writer last handed a feedhold byte to the port.
+    feedhold_written: Mutex<Option<Instant>>,
     realtime: Mutex<Option<mpsc::UnboundedSender<u8>>>,
     ordered: Mutex<Option<mpsc::UnboundedSender<Out>>>,
     next_n: AtomicU64,
@@ -257,6 +259,7 @@ impl TinyG {
                 planner_free: None,
                 provisional: None,
             }),
+            feedhold_written: Mutex::new(None),
             realtime: Mutex::new(None),
             ordered: Mutex::new(None),
             next_n: AtomicU64::new(1),
@@ -296,6 +299,17 @@ impl TinyG {
             }
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
+    }
+
+    /// When a feedhold byte was last written to the port (for latency
+    /// measurements).
+    pub fn last_feedhold_written(&self) -> Option<std::time::Instant> {
+        let g = self
+            .shared
+            .feedhold_written
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        g.map(Instant::into_std)
     }
 
     /// The firmware build the board reported (0 before the first connect).
@@ -660,6 +674,7 @@ impl Actor {
         });
         let (rt_tx, mut rt_rx) = mpsc::unbounded_channel::<u8>();
         let (out_tx, mut out_rx) = mpsc::unbounded_channel::<Out>();
+        let shared = Arc::clone(&self.shared);
         let writer = tokio::spawn(async move {
             loop {
                 let item = tokio::select! {
@@ -668,7 +683,16 @@ impl Actor {
                     o = out_rx.recv() => match o { Some(o) => o, None => return },
                 };
                 let r = match item {
-                    Out::Byte(b) => wr.write_all(&[b]).await,
+                    Out::Byte(b) => {
+                        let r = wr.write_all(&[b]).await;
+                        if b == protocol::FEEDHOLD {
+                            *shared
+                                .feedhold_written
+                                .lock()
+                                .unwrap_or_else(|e| e.into_inner()) = Some(Instant::now());
+                        }
+                        r
+                    }
                     Out::Line(l) => {
                         let mut bytes = l.into_bytes();
                         bytes.push(b'\n');
