@@ -502,21 +502,27 @@ where
         }
     }
 
+    /// Reads and publishes the axis status; a controller fault ends the cycle.
+    async fn poll_axis(&mut self) -> Result<StepperStatus, Abort> {
+        let s = self
+            .dev
+            .stepper
+            .status()
+            .await
+            .map_err(axis("stepper status"))?;
+        self.publish_axis(&s);
+        if s.state.is_fault() {
+            return Err(Abort::Fault(format!(
+                "motion controller entered {:?}",
+                s.state
+            )));
+        }
+        Ok(s)
+    }
+
     async fn wait_idle(&mut self, run: u64) -> Result<StepperStatus, Abort> {
         loop {
-            let s = self
-                .dev
-                .stepper
-                .status()
-                .await
-                .map_err(axis("stepper status"))?;
-            self.publish_axis(&s);
-            if s.state.is_fault() {
-                return Err(Abort::Fault(format!(
-                    "motion controller entered {:?}",
-                    s.state
-                )));
-            }
+            let s = self.poll_axis().await?;
             if s.state.is_idle() {
                 return Ok(s);
             }
@@ -710,19 +716,7 @@ where
             let block = self.read_block(ctx).await?;
             decimator.push(&block, &mut samples);
             pending.extend(samples.drain(..).filter(|s| s.t_s >= t_rec0));
-            let cur = self
-                .dev
-                .stepper
-                .status()
-                .await
-                .map_err(axis("stepper status"))?;
-            self.publish_axis(&cur);
-            if cur.state.is_fault() {
-                return Err(Abort::Fault(format!(
-                    "motion controller entered {:?}",
-                    cur.state
-                )));
-            }
+            let cur = self.poll_axis().await?;
             let stopped = cur.state.is_idle();
             if stopped && (cur.position_mm - params.travel_mm).abs() > ARRIVED_MM {
                 return Err(Abort::Fault(format!(

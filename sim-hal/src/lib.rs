@@ -116,6 +116,29 @@ pub struct MachineSpec {
     pub stroke_right_um: f64,
 }
 
+impl Default for MachineSpec {
+    /// The HAMR recoater: 0–320 mm at up to 150 mm/s, 0–10 V at 50 V/s
+    /// into a 15 V/V amplifier, 50 kS/s bridges, strokes 63.8 and 72.5 µm.
+    fn default() -> Self {
+        Self {
+            axis: AxisLimits {
+                min_mm: 0.0,
+                max_mm: 320.0,
+                max_feed_mm_s: 150.0,
+            },
+            piezo: PiezoLimits {
+                min_v: 0.0,
+                max_v: 10.0,
+                slew_v_per_s: 50.0,
+                amplifier_gain: 15.0,
+            },
+            sample_rate: SampleRate::from_divisor(1).expect("valid divisor"),
+            stroke_left_um: 63.8,
+            stroke_right_um: 72.5,
+        }
+    }
+}
+
 /// Errors of the simulated devices.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {

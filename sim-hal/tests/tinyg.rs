@@ -25,16 +25,8 @@ struct Rig {
 
 async fn rig(time_scale: f64) -> Rig {
     let spec = MachineSpec {
-        axis: LIMITS,
-        piezo: hal::piezo::PiezoLimits {
-            min_v: 0.0,
-            max_v: 10.0,
-            slew_v_per_s: 50.0,
-            amplifier_gain: 15.0,
-        },
         sample_rate: hal::bridge::SampleRate::from_divisor(5).unwrap(),
-        stroke_left_um: 63.8,
-        stroke_right_um: 72.5,
+        ..MachineSpec::default()
     };
     let machine = SimMachine::new(
         spec,
