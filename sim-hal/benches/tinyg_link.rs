@@ -71,7 +71,9 @@ async fn setup_and_run(rt: &tokio::runtime::Runtime) {
                     if let Some(w) = driver.last_feedhold_written().filter(|w| *w >= t0) {
                         break w;
                     }
-                    std::hint::spin_loop();
+                    // Sleep rather than spin: a spinning waiter would take one of
+                    // the two cores from the runtime it is measuring.
+                    std::thread::sleep(Duration::from_micros(20));
                     assert!(
                         t0.elapsed() < Duration::from_secs(1),
                         "feedhold never written"
@@ -83,7 +85,9 @@ async fn setup_and_run(rt: &tokio::runtime::Runtime) {
                     if let Some(s) = s.filter(|s| *s >= t0) {
                         break s;
                     }
-                    std::hint::spin_loop();
+                    // Sleep rather than spin: a spinning waiter would take one of
+                    // the two cores from the runtime it is measuring.
+                    std::thread::sleep(Duration::from_micros(20));
                     assert!(
                         t0.elapsed() < Duration::from_secs(1),
                         "feedhold never arrived"
@@ -116,27 +120,48 @@ async fn setup_and_run(rt: &tokio::runtime::Runtime) {
         lat_ms[lat_ms.len() - 1]
     );
 
-    // Streaming: moves of 2 µm take about 2.8 ms each (triangular profile at
-    // 1000 mm/s²), a little longer than their 26-byte line takes on the
-    // wire (2.3 ms), so the line is the bottleneck and the planner should
-    // never run dry.
+    // Streaming. A 24-byte move line takes 2.08 ms on the wire at 115200
+    // baud. Moves of 1.2 µm last 2.19 ms (triangular profile at 1000 mm/s²),
+    // just longer than their line: the line is nearly the bottleneck and
+    // the planner should never run dry. Moves of 0.3 µm (1.1 ms) are
+    // faster than the line: it is the bottleneck and the planner must
+    // starve; what matters there is how busy the driver keeps the line.
+    stream(&mut driver, &emu, &machine, 0.0012, 1.0).await;
+    stream(&mut driver, &emu, &machine, 0.0003, 5.0).await;
+}
+
+async fn stream(
+    driver: &mut TinyG,
+    emu: &sim_hal::tinyg_emu::TinygEmulator,
+    machine: &SimMachine,
+    step_mm: f64,
+    x0: f64,
+) {
+    let stats = emu.stats();
+    let clock = machine.clock();
+    // Position at the start, then count from the first accepted move on.
+    driver.submit_move(x0, 150.0).await.unwrap().await.unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut accepted = Vec::with_capacity(1000);
+    let first = driver.submit_move(x0 + step_mm, 150.0).await.unwrap();
+    first.await.unwrap();
     let bytes0 = stats.bytes_in.load(Ordering::Relaxed);
     let starved0 = stats.starved_us.load(Ordering::Relaxed);
     let moves0 = stats.moves.load(Ordering::Relaxed);
-    let t0 = machine.clock().now_s();
-    let mut x = 0.0;
-    let mut accepted = Vec::with_capacity(1000);
-    for i in 0..1000 {
-        x = 1.0 + 0.002 * f64::from(i + 1);
+    let idle0 = stats.line_idle_us.load(Ordering::Relaxed);
+    let full0 = stats.planner_full_us.load(Ordering::Relaxed);
+    let t0 = clock.now_s();
+    let mut x = x0;
+    for i in 2..=1000 {
+        x = x0 + step_mm * f64::from(i);
         accepted.push(driver.submit_move(x, 150.0).await.unwrap());
     }
     for a in accepted {
         a.await.unwrap();
     }
-    let t_sent = machine.clock().now_s();
+    let t_sent = clock.now_s();
     let st = driver
-        .wait_until_idle(&machine.clock(), Duration::from_millis(2))
+        .wait_until_idle(&clock, Duration::from_millis(2))
         .await
         .unwrap();
     let bytes = stats.bytes_in.load(Ordering::Relaxed) - bytes0;
@@ -144,15 +169,21 @@ async fn setup_and_run(rt: &tokio::runtime::Runtime) {
     let used = bytes as f64 / ((t_sent - t0) * line_rate);
     let starved_ms = (stats.starved_us.load(Ordering::Relaxed) - starved0) as f64 / 1e3;
     println!(
-        "streaming 1000 moves: {} bytes in {:.3} s = {:.1} % of the 115200-baud byte rate; \
+        "streaming 1000 moves of {:.1} µm: {} bytes in {:.3} s = {:.1} % of the 115200-baud byte rate; \
          planner empty for {:.1} ms in all; {} moves executed; dropped bytes {}; final x {:.4} (commanded {:.4})",
+        step_mm * 1e3,
         bytes,
         t_sent - t0,
         100.0 * used,
         starved_ms,
-        stats.moves.load(Ordering::Relaxed) - moves0,
+        stats.moves.load(Ordering::Relaxed) - moves0 + 1,
         stats.dropped_bytes.load(Ordering::Relaxed),
         st.position_mm,
         x
+    );
+    println!(
+        "  line idle with nothing sent {:.1} ms; a complete line waiting for planner room {:.1} ms",
+        (stats.line_idle_us.load(Ordering::Relaxed) - idle0) as f64 / 1e3,
+        (stats.planner_full_us.load(Ordering::Relaxed) - full0) as f64 / 1e3
     );
 }

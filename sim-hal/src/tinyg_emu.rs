@@ -91,6 +91,10 @@ pub struct EmulatorStats {
     pub suppressed: AtomicU64,
     /// Device time the planner spent empty between accepted moves, µs.
     pub starved_us: AtomicU64,
+    /// Device time the line sat idle with nothing sent by the host, µs.
+    pub line_idle_us: AtomicU64,
+    /// Device time a complete line waited for planner room, µs.
+    pub planner_full_us: AtomicU64,
     /// Wall-clock instant at which the last feedhold byte was read from
     /// the line (before the emulated wire delay).
     pub last_feedhold_read: std::sync::Mutex<Option<std::time::Instant>>,
@@ -329,6 +333,15 @@ impl Emu {
 
     fn step(&mut self) {
         let now = self.now();
+        let dt_us = ((now - self.last_dev).max(0.0) * 1e6) as u64;
+        if self.wire.is_empty() {
+            self.stats.line_idle_us.fetch_add(dt_us, Ordering::Relaxed);
+        }
+        if self.rx.contains(&b'\n') {
+            self.stats
+                .planner_full_us
+                .fetch_add(dt_us, Ordering::Relaxed);
+        }
         self.credit += (now - self.last_dev) * f64::from(self.cfg.baud) / 10.0;
         self.last_dev = now;
         while self.credit >= 1.0 {
