@@ -417,6 +417,19 @@ mod tests {
             }
         }
 
+        /// Every move the driver can build from values the API accepts is a
+        /// clean line: no realtime or control characters, short enough.
+        #[test]
+        fn every_accepted_move_is_a_clean_line(
+            n in proptest::num::u64::ANY,
+            x in 0.0f64..=1000.0,
+            feed in 1e-9f64..=150.0,
+        ) {
+            let line = move_line(n, x, feed);
+            proptest::prop_assert!(check_line(&line).is_ok(), "{line}");
+            proptest::prop_assert!(check_line(&home_line(n)).is_ok());
+        }
+
         /// JSON-shaped noise: valid JSON of any shape parses or is refused,
         /// never panics.
         #[test]
