@@ -463,10 +463,16 @@ impl Config {
             "must be in 0 < v <= axis.max_velocity_mm_s",
         )?;
         check(
-            "sim.hysteretic_fraction",
-            s.hysteretic_fraction,
-            (0.0..=1.0).contains(&s.hysteretic_fraction),
-            "must be in 0..=1",
+            "sim.hysteresis_width_fraction",
+            s.hysteresis_width_fraction,
+            (0.0..=0.3).contains(&s.hysteresis_width_fraction),
+            "must be in 0..=0.3 (share of the stroke)",
+        )?;
+        check(
+            "sim.creep_per_decade",
+            s.creep_per_decade,
+            (0.0..=0.1).contains(&s.creep_per_decade),
+            "must be in 0..=0.1",
         )?;
         check(
             "sim.preisach_grid",

@@ -5,6 +5,7 @@
 pub mod api;
 pub mod config;
 pub mod device;
+pub mod positioner;
 pub mod recoat;
 pub mod runs;
 pub mod trace;

@@ -45,6 +45,57 @@ enum Cmd {
         /// Configuration file.
         file: PathBuf,
     },
+    /// Identify, plan with and inspect the blade positioner's model.
+    Positioner {
+        #[command(subcommand)]
+        command: PosCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum PosCmd {
+    /// Fit a model to sweeps (in time order, starting from the wiped state).
+    Fit {
+        /// Sweep files (`t_s,daq_v,left_um,right_um` or with `left_v,right_v`).
+        #[arg(required = true)]
+        sweeps: Vec<PathBuf>,
+        /// Model file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Plan DAQ voltages for target heights, continuing from the model's state.
+    Plan {
+        /// Model file.
+        #[arg(long)]
+        model: PathBuf,
+        /// Targets (`target_um`, or `left_um,right_um`).
+        #[arg(long)]
+        targets: PathBuf,
+        /// Plan file to write (`target_index,left_v,right_v`).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write an identification sweep of the simulated blade.
+    Simulate {
+        /// Sweep file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the random reversals and the sensor noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Plot a measured sweep (left side) with the model over it, as SVG.
+    Plot {
+        /// Model file.
+        #[arg(long)]
+        model: PathBuf,
+        /// Sweep file.
+        #[arg(long)]
+        sweep: PathBuf,
+        /// SVG file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn load(path: &std::path::Path) -> Result<Config, String> {
@@ -117,7 +168,31 @@ fn main() -> ExitCode {
         .with_ansi(std::io::stderr().is_terminal())
         .init();
     let cli = Cli::parse();
+    if let Cmd::Positioner { command } = &cli.command {
+        use recoater::positioner::cli;
+        let r = match command {
+            PosCmd::Fit { sweeps, out } => cli::fit_cmd(sweeps, out),
+            PosCmd::Plan {
+                model,
+                targets,
+                out,
+            } => cli::plan_cmd(model, targets, out),
+            PosCmd::Simulate { out, seed } => cli::simulate_cmd(out, *seed),
+            PosCmd::Plot { model, sweep, out } => cli::plot_cmd(model, sweep, out),
+        };
+        return match r {
+            Ok(msg) => {
+                println!("{msg}");
+                ExitCode::SUCCESS
+            }
+            Err(f) => {
+                eprintln!("recoater: {}", f.message);
+                ExitCode::from(f.code)
+            }
+        };
+    }
     let result = match cli.command {
+        Cmd::Positioner { .. } => unreachable!("handled above"),
         Cmd::CheckConfig { file } => load(&file).map(|c| {
             println!("{}: ok (backend {:?})", file.display(), c.machine.backend);
         }),

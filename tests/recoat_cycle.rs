@@ -22,7 +22,7 @@ fn a_recoat_produces_a_consistent_trace_through_the_tinyg_emulator() {
 fn recoat_produces_a_consistent_trace(stepper: &str) {
     let config = Config::load(&common::default_config()).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start_stepper(dir.path(), 20.0, stepper);
+    let d = Daemon::start_stepper(dir.path(), 5.0, stepper);
     let (v, layer) = (100.0, 50.0);
 
     let r = d.post_json(
@@ -114,7 +114,15 @@ fn recoat_produces_a_consistent_trace(stepper: &str) {
     };
     let mean =
         |rows: &[&[f64; 8]], k: usize| rows.iter().map(|r| r[k]).sum::<f64>() / rows.len() as f64;
-    assert!(rms(&off, 2) < 0.006, "fx off powder {}", rms(&off, 2));
+    let worst = off
+        .iter()
+        .max_by(|a, b| a[2].abs().total_cmp(&b[2].abs()))
+        .unwrap();
+    assert!(
+        rms(&off, 2) < 0.006,
+        "fx off powder {}, worst row {worst:?}",
+        rms(&off, 2)
+    );
     assert!(rms(&off, 3) < 0.004, "fz off powder {}", rms(&off, 3));
     assert!(
         mean(&on, 2) > 0.02,

@@ -58,8 +58,10 @@ pub struct SimParams {
     pub accel_mm_s2: f64,
     /// Feed of the homing cycle, mm/s.
     pub homing_feed_mm_s: f64,
-    /// Share of the piezo stroke that is hysteretic (0..1).
-    pub hysteretic_fraction: f64,
+    /// Width of the major loop at mid-range as a share of the stroke.
+    pub hysteresis_width_fraction: f64,
+    /// Creep per decade of time after a step, relative.
+    pub creep_per_decade: f64,
     /// Relays per side of the Preisach threshold grid.
     pub preisach_grid: usize,
     /// Blade-mount height at which the blade tip is level with the build
@@ -88,8 +90,9 @@ impl Default for SimParams {
             start_x_mm: 12.0,
             accel_mm_s2: 1000.0,
             homing_feed_mm_s: 25.0,
-            hysteretic_fraction: 0.15,
-            preisach_grid: 40,
+            hysteresis_width_fraction: 0.10,
+            creep_per_decade: 0.005,
+            preisach_grid: 60,
             blade_reference_um: 30.0,
             block_samples: 1000,
             noise_uv: 0.3,
@@ -239,8 +242,8 @@ struct Plant {
 
 impl Plant {
     fn apply_volts(&mut self, v: PiezoVolts, now: Duration) {
-        self.left.apply(v.left_v);
-        self.right.apply(v.right_v);
+        self.left.apply_at(v.left_v, now.as_secs_f64());
+        self.right.apply_at(v.right_v, now.as_secs_f64());
         self.volts = v;
         self.volts_at = Some(now);
         self.min_v = self.min_v.min(v.left_v).min(v.right_v);
@@ -288,16 +291,18 @@ impl SimMachine {
             ),
             left: PreisachPlant::new(
                 spec.stroke_left_um,
-                params.hysteretic_fraction,
+                params.hysteresis_width_fraction,
                 fs,
                 params.preisach_grid,
-            ),
+            )
+            .with_creep(params.creep_per_decade),
             right: PreisachPlant::new(
                 spec.stroke_right_um,
-                params.hysteretic_fraction,
+                params.hysteresis_width_fraction,
                 fs,
                 params.preisach_grid,
-            ),
+            )
+            .with_creep(params.creep_per_decade),
             volts: PiezoVolts::SAFE,
             volts_at: None,
             min_v: 0.0,
@@ -364,8 +369,8 @@ impl SimMachine {
             piezo: p.volts,
             piezo_min_v: p.min_v,
             piezo_max_v: p.max_v,
-            blade_left_um: p.left.displacement_um(),
-            blade_right_um: p.right.displacement_um(),
+            blade_left_um: p.left.displacement_at(now),
+            blade_right_um: p.right.displacement_at(now),
             layer_um: p.layer_um,
             moves_accepted: p.moves_accepted,
         }
@@ -538,8 +543,8 @@ impl BridgeInput for SimBridges {
         let noise = Normal::new(0.0, params.noise_uv.max(0.0)).expect("finite noise");
         let mut p = self.shared.plant();
         let _ = p.motion.status(now);
-        let h_left = p.left.displacement_um();
-        let h_right = p.right.displacement_um();
+        let h_left = p.left.displacement_at(now);
+        let h_right = p.right.displacement_at(now);
         let layer = p.layer_um;
         let gap_left = layer + params.blade_reference_um - h_left;
         let gap_right = layer + params.blade_reference_um - h_right;
