@@ -850,7 +850,8 @@ mod tests {
         let b = m.probe();
         assert!(b.x_mm < 290.0, "stopped short of the target: {b:?}");
         assert_eq!(b.velocity_mm_s, 0.0, "axis at rest: {b:?}");
-        assert_eq!(a.blade_left_um, 0.0, "the blade mount is back up");
+        // Up to the creep still relaxing (under 1 % of the 31 µm it was down).
+        assert!(a.blade_left_um.abs() < 0.3, "the blade mount is back up: {a:?}");
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
