@@ -11,8 +11,9 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde_json::json;
 
+use crate::blade::BladeReport;
 use crate::config::Config;
-use crate::device::{DeviceHandle, MachineStatus, StartError};
+use crate::device::{BladeError, DeviceHandle, MachineStatus, StartError};
 use crate::recoat::RecoatRequest;
 use crate::runs::{RunRecord, RunStore};
 
@@ -25,6 +26,8 @@ pub struct AppState {
     pub runs: Arc<RunStore>,
     /// The validated configuration.
     pub config: Arc<Config>,
+    /// Highest level blade height the positioner reaches, µm.
+    pub max_level_um: f64,
 }
 
 /// An API error: a status and a message for a person.
@@ -94,6 +97,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/recoats/{id}/trace", get(get_trace))
         .route("/api/v1/stop", post(stop))
         .route("/api/v1/alarm/clear", post(clear_alarm))
+        .route("/api/v1/blade", get(get_blade).put(put_blade))
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .with_state(state)
 }
@@ -107,11 +111,13 @@ async fn start_recoat(
     body: Result<Json<RecoatRequest>, JsonRejection>,
 ) -> Result<Response, ApiError> {
     let Json(req) = body?;
-    let params = req.validate(&s.config).map_err(|e| ApiError {
-        status: StatusCode::UNPROCESSABLE_ENTITY,
-        message: e.to_string(),
-        field: Some(e.field),
-    })?;
+    let params = req
+        .validate(&s.config, s.max_level_um)
+        .map_err(|e| ApiError {
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            message: e.to_string(),
+            field: Some(e.field),
+        })?;
     let id = s.device.recoat(params).await?;
     let location = format!("/api/v1/recoats/{id}");
     let body = json!({ "id": id, "state": "queued", "location": location });
@@ -169,4 +175,47 @@ async fn stop(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiE
 async fn clear_alarm(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
     s.device.clear_alarm().await?;
     Ok(Json(json!({ "cleared": true })))
+}
+
+/// A blade move request.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BladeRequest {
+    height_um: f64,
+    #[serde(default)]
+    tilt_um: f64,
+}
+
+impl From<BladeError> for ApiError {
+    fn from(e: BladeError) -> Self {
+        let status = match e {
+            BladeError::Unreachable(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            BladeError::NeedsParking(_) | BladeError::Busy(_) => StatusCode::CONFLICT,
+            BladeError::Device(_) => StatusCode::SERVICE_UNAVAILABLE,
+        };
+        let field = matches!(e, BladeError::Unreachable(_)).then_some("height_um");
+        Self {
+            status,
+            message: e.to_string(),
+            field,
+        }
+    }
+}
+
+async fn get_blade(State(s): State<AppState>) -> Json<BladeReport> {
+    Json(s.device.status().blade)
+}
+
+async fn put_blade(
+    State(s): State<AppState>,
+    body: Result<Json<BladeRequest>, JsonRejection>,
+) -> Result<Json<BladeReport>, ApiError> {
+    let Json(req) = body?;
+    if !(req.height_um.is_finite() && req.tilt_um.is_finite()) {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "height_um and tilt_um must be finite numbers",
+        ));
+    }
+    Ok(Json(s.device.set_blade(req.height_um, req.tilt_um).await?))
 }

@@ -61,6 +61,8 @@ pub struct Config {
     pub calibration: CalibrationConfig,
     /// Recoat cycle settings and limits.
     pub recoat: RecoatConfig,
+    /// The blade positioner.
+    pub positioner: PositionerConfig,
     /// TinyG serial line (hardware backend).
     pub tinyg: Option<TinygConfig>,
     /// DAQ channel names (hardware backend).
@@ -227,6 +229,15 @@ impl Default for RecoatConfig {
             tare_s: 0.2,
         }
     }
+}
+
+/// The blade positioner.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PositionerConfig {
+    /// Model file from `recoater positioner fit`; without one, the
+    /// rising-voltage transfer functions are used as a linear model.
+    pub model_file: Option<PathBuf>,
 }
 
 /// The TinyG serial line.

@@ -19,8 +19,10 @@ use serde::Serialize;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
 
+use crate::blade::{Blade, BladeReport};
 use crate::config::Config;
-use crate::recoat::{RecoatParams, blade_volts, estimated_heights_um};
+use crate::positioner::{SideVolts, Unreachable};
+use crate::recoat::RecoatParams;
 use crate::runs::{RunState, RunStore, now_rfc3339};
 use crate::trace::{SummaryAcc, TraceRow, TraceWriter};
 
@@ -98,15 +100,6 @@ pub struct AxisStatus {
     pub homed: bool,
 }
 
-/// Blade-mount height estimated open loop from the piezo voltages.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct BladeHeight {
-    /// Left end, µm down.
-    pub left_um: f64,
-    /// Right end, µm down.
-    pub right_um: f64,
-}
-
 /// The state the API reports.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct MachineStatus {
@@ -120,8 +113,8 @@ pub struct MachineStatus {
     pub stepper: Option<AxisStatus>,
     /// Piezo voltages last written.
     pub piezo: PiezoVolts,
-    /// Estimated blade-mount height.
-    pub blade_height_um: BladeHeight,
+    /// The blade positioner: commanded and predicted heights.
+    pub blade: BladeReport,
     /// The link to the motion controller, for axes behind one.
     pub link: Option<LinkState>,
     /// The last device error, if any.
@@ -148,6 +141,26 @@ pub enum StartError {
     Alarm(String),
 }
 
+/// Why the blade was not moved.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BladeError {
+    /// The target is outside what the piezos reach; nothing changed.
+    #[error(transparent)]
+    Unreachable(#[from] Unreachable),
+    /// The hysteretic state is unknown and the wipe-out needs the blade
+    /// parked at home, off the powder.
+    #[error(
+        "the positioner state is unknown and its wipe-out (0 → 10 → 0 V) needs the axis homed and at x = 0, off the powder: {0}"
+    )]
+    NeedsParking(String),
+    /// A run is in progress.
+    #[error("run {0} is in progress")]
+    Busy(u64),
+    /// A device error.
+    #[error("{0}")]
+    Device(String),
+}
+
 /// A request to the device task.
 pub enum Command {
     /// Start a recoat; the reply carries the run id as soon as it is stored.
@@ -162,6 +175,15 @@ pub enum Command {
     Stop {
         /// The aborted run, if any.
         reply: oneshot::Sender<Option<u64>>,
+    },
+    /// Move the blade to a height (and tilt) through the positioner.
+    SetBlade {
+        /// Height, µm down.
+        height_um: f64,
+        /// Tilt, right − left, µm.
+        tilt_um: f64,
+        /// The blade afterwards, or why not.
+        reply: oneshot::Sender<Result<BladeReport, BladeError>>,
     },
     /// Clear a motion-controller alarm.
     ClearAlarm {
@@ -219,6 +241,24 @@ impl DeviceHandle {
         rx.await.map_err(|_| StartError::Unavailable)?
     }
 
+    /// Moves the blade through the positioner.
+    ///
+    /// # Errors
+    /// [`BladeError`].
+    pub async fn set_blade(&self, height_um: f64, tilt_um: f64) -> Result<BladeReport, BladeError> {
+        let (reply, rx) = oneshot::channel();
+        let unavailable = || BladeError::Device("the device task is not running".into());
+        self.tx
+            .send(Command::SetBlade {
+                height_um,
+                tilt_um,
+                reply,
+            })
+            .await
+            .map_err(|_| unavailable())?;
+        rx.await.map_err(|_| unavailable())?
+    }
+
     /// Asks the task to go to the safe state and end.
     pub async fn shutdown(&self) {
         let _ = self.tx.send(Command::Shutdown).await;
@@ -240,6 +280,7 @@ pub fn spawn<S, P, B, L>(
     devices: Devices<S, P, B, L>,
     config: Arc<Config>,
     runs: Arc<RunStore>,
+    blade: Blade,
 ) -> (DeviceHandle, JoinHandle<()>)
 where
     S: Stepper + 'static,
@@ -254,16 +295,17 @@ where
         current_run: None,
         stepper: None,
         piezo: devices.piezo.last_written(),
-        blade_height_um: BladeHeight {
-            left_um: 0.0,
-            right_um: 0.0,
-        },
+        blade: blade.report(SideVolts {
+            left_v: 0.0,
+            right_v: 0.0,
+        }),
         link: devices.stepper.link(),
         last_error: None,
     };
     let (status_tx, status_rx) = watch::channel(initial.clone());
     let task = Task {
         dev: devices,
+        blade,
         config,
         runs,
         rx,
@@ -322,6 +364,7 @@ impl RunCtx {
 
 struct Task<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
     dev: Devices<S, P, B, L>,
+    blade: Blade,
     config: Arc<Config>,
     runs: Arc<RunStore>,
     rx: mpsc::Receiver<Command>,
@@ -362,6 +405,14 @@ where
                 Some(Command::Stop { reply }) => {
                     self.make_safe().await;
                     let _ = reply.send(None);
+                }
+                Some(Command::SetBlade {
+                    height_um,
+                    tilt_um,
+                    reply,
+                }) => {
+                    let r = self.move_blade(height_um, tilt_um).await;
+                    let _ = reply.send(r.map(|()| self.status.blade.clone()));
                 }
                 Some(Command::ClearAlarm { reply }) => {
                     let r = self
@@ -411,14 +462,77 @@ where
 
     fn publish(&mut self) {
         let v = self.dev.piezo.last_written();
-        let (l, r) = estimated_heights_um(&self.config, v);
         self.status.piezo = v;
         self.status.link = self.dev.stepper.link();
-        self.status.blade_height_um = BladeHeight {
-            left_um: l,
-            right_um: r,
-        };
+        self.status.blade = self.blade.report(SideVolts {
+            left_v: v.left_v,
+            right_v: v.right_v,
+        });
         self.status_tx.send_replace(self.status.clone());
+    }
+
+    /// Moves the blade through the positioner: plans first (nothing moves
+    /// for an unreachable target), wipes out an unknown state if the axis
+    /// is parked at home, then ramps within the slew limit.
+    async fn move_blade(&mut self, height_um: f64, tilt_um: f64) -> Result<(), BladeError> {
+        self.blade.plan(height_um, tilt_um)?;
+        if !self.blade.state_known() {
+            let s = self
+                .dev
+                .stepper
+                .status()
+                .await
+                .map_err(|e| BladeError::Device(format!("stepper status: {e}")))?;
+            if !s.homed || s.position_mm.abs() > 0.01 {
+                return Err(BladeError::NeedsParking(format!(
+                    "axis {} at x = {:.3} mm",
+                    if s.homed { "homed" } else { "not homed" },
+                    s.position_mm
+                )));
+            }
+            tracing::info!("positioner wipe-out: 0 V -> 10 V -> 0 V at home");
+            for v in [10.0, 0.0] {
+                if let Err(e) = self.ramp(PiezoVolts::both(v)).await {
+                    self.blade.lost();
+                    return Err(BladeError::Device(format!("piezo: {e}")));
+                }
+            }
+            self.blade.wiped();
+        }
+        let v = self.blade.plan(height_um, tilt_um)?;
+        let target = PiezoVolts {
+            left_v: v.left_v,
+            right_v: v.right_v,
+        };
+        if let Err(e) = self.ramp(target).await {
+            self.blade.lost();
+            return Err(BladeError::Device(format!("piezo: {e}")));
+        }
+        self.blade.applied(v, Some((height_um, tilt_um)));
+        self.publish();
+        Ok(())
+    }
+
+    async fn ramp(&mut self, target: PiezoVolts) -> Result<(), P::Error> {
+        let clock = self.dev.clock;
+        self.dev.piezo.ramp_to(target, &clock, RAMP_STEP).await
+    }
+
+    /// Raises the blade (0 V), keeping the positioner's state in step.
+    async fn raise_blade(&mut self) -> Result<(), P::Error> {
+        let r = self.dev.piezo.write_safe().await;
+        if r.is_err() {
+            self.dev.piezo.emergency_safe();
+        }
+        self.blade.applied(
+            SideVolts {
+                left_v: 0.0,
+                right_v: 0.0,
+            },
+            None,
+        );
+        self.publish();
+        r
     }
 
     fn publish_axis(&mut self, s: &StepperStatus) {
@@ -450,9 +564,8 @@ where
     /// stopped with its queue discarded, then acquisition stopped. Errors
     /// are logged: every step is tried regardless.
     async fn make_safe(&mut self) {
-        if let Err(e) = self.dev.piezo.write_safe().await {
-            tracing::error!("piezo safe write failed, forcing: {e}");
-            self.dev.piezo.emergency_safe();
+        if let Err(e) = self.raise_blade().await {
+            tracing::error!("piezo safe write failed, forced: {e}");
         }
         if let Err(e) = self.dev.stepper.feedhold().await {
             tracing::error!("feedhold failed: {e}");
@@ -492,6 +605,9 @@ where
                 }
                 Ok(Command::ClearAlarm { reply }) => {
                     let _ = reply.send(Err(StartError::Busy(run)));
+                }
+                Ok(Command::SetBlade { reply, .. }) => {
+                    let _ = reply.send(Err(BladeError::Busy(run)));
                 }
                 Ok(Command::Stop { reply }) => return Err(Abort::Stop(reply)),
                 Ok(Command::Shutdown) | Err(mpsc::error::TryRecvError::Disconnected) => {
@@ -657,14 +773,24 @@ where
             .await
             .map_err(fault("platform"))?;
         self.poll_inbox(id)?;
-        let volts = blade_volts(&config, params.blade_height_um);
-        ctx.note_volts(volts);
-        self.dev
-            .piezo
-            .ramp_to(volts, &clock, RAMP_STEP)
+        // The pass starts from home with the blade set there (the wipe-out,
+        // if one is due, happens off the powder).
+        let s = self.poll_axis().await?;
+        if s.position_mm.abs() > ARRIVED_MM {
+            self.raise_blade().await.map_err(fault("piezo"))?;
+            self.dev
+                .stepper
+                .move_to(0.0, params.velocity_mm_s)
+                .await
+                .map_err(axis("move home"))?;
+            self.wait_idle(id).await?;
+        }
+        self.move_blade(params.blade_height_um, 0.0)
             .await
-            .map_err(fault("piezo"))?;
-        self.publish();
+            .map_err(|e| Abort::Fault(format!("blade: {e}")))?;
+        let pv = self.dev.piezo.last_written();
+        ctx.note_volts(pv);
+        let volts = pv;
         self.poll_inbox(id)?;
 
         self.set_phase(Some(Phase::Taring));
@@ -773,8 +899,7 @@ where
 
         self.set_phase(Some(Phase::Returning));
         let t = clock.now_s();
-        self.dev.piezo.write_safe().await.map_err(fault("piezo"))?;
-        self.publish();
+        self.raise_blade().await.map_err(fault("piezo"))?;
         self.dev
             .stepper
             .move_to(0.0, params.velocity_mm_s)
@@ -850,8 +975,11 @@ mod tests {
         let b = m.probe();
         assert!(b.x_mm < 290.0, "stopped short of the target: {b:?}");
         assert_eq!(b.velocity_mm_s, 0.0, "axis at rest: {b:?}");
-        // Up to the creep still relaxing (under 1 % of the 31 µm it was down).
-        assert!(a.blade_left_um.abs() < 0.3, "the blade mount is back up: {a:?}");
+        // Up to the creep still relaxing (a few % of the 31 µm it was down).
+        assert!(
+            a.blade_left_um.abs() < 0.3,
+            "the blade mount is back up: {a:?}"
+        );
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -859,7 +987,8 @@ mod tests {
         let (config, m) = sim(10.0);
         let dir = tempfile::tempdir().unwrap();
         let runs = Arc::new(RunStore::open(dir.path()).unwrap());
-        let (handle, join) = spawn(devices(&m), Arc::new(config), Arc::clone(&runs));
+        let blade = Blade::load(&config, dir.path()).unwrap();
+        let (handle, join) = spawn(devices(&m), Arc::new(config), Arc::clone(&runs), blade);
         let id = handle
             .recoat(RecoatParams {
                 velocity_mm_s: 20.0,

@@ -3,6 +3,7 @@
 #![warn(missing_docs)]
 
 pub mod api;
+pub mod blade;
 pub mod config;
 pub mod device;
 pub mod positioner;
@@ -45,6 +46,7 @@ fn spawn_devices<S: hal::stepper::Stepper + 'static>(
     m: &sim_hal::SimMachine,
     config: Arc<Config>,
     runs: Arc<RunStore>,
+    blade: blade::Blade,
 ) -> (device::DeviceHandle, tokio::task::JoinHandle<()>) {
     let devices = Devices {
         stepper,
@@ -53,7 +55,7 @@ fn spawn_devices<S: hal::stepper::Stepper + 'static>(
         platform: m.platform(),
         clock: m.clock(),
     };
-    device::spawn(devices, config, runs)
+    device::spawn(devices, config, runs, blade)
 }
 
 /// Runs the daemon on `listener` until `shutdown` completes: on shutdown the
@@ -68,15 +70,28 @@ pub async fn serve(
 ) -> Result<(), ServeError> {
     let config = Arc::new(config);
     let runs = Arc::new(RunStore::open(&config.daemon.data_dir)?);
+    let blade =
+        blade::Blade::load(&config, &config.daemon.data_dir).map_err(ServeError::Backend)?;
+    let max_level_um = blade.model().max_level_um();
+    if config.recoat.blade_height_um > max_level_um {
+        return Err(ServeError::Backend(format!(
+            "config key `recoat.blade_height_um` = {}: must be in 0..={max_level_um:.1} µm (the positioner model's reach)",
+            config.recoat.blade_height_um
+        )));
+    }
     // Whatever must live as long as the devices (the TinyG emulator).
     let mut _keep_alive: Option<Box<dyn std::any::Any + Send>> = None;
     let (device, mut device_task) = match config.machine.backend {
         Backend::Sim => {
             let m = sim_hal::SimMachine::new(config.machine_spec(), config.sim.clone());
             match config.sim.stepper {
-                sim_hal::SimStepperKind::Model => {
-                    spawn_devices(m.stepper(), &m, Arc::clone(&config), Arc::clone(&runs))
-                }
+                sim_hal::SimStepperKind::Model => spawn_devices(
+                    m.stepper(),
+                    &m,
+                    Arc::clone(&config),
+                    Arc::clone(&runs),
+                    blade,
+                ),
                 sim_hal::SimStepperKind::Emulator => {
                     let link = config.daemon.data_dir.join("tinyg-emulator");
                     let emu = m
@@ -89,7 +104,7 @@ pub async fn serve(
                         .await
                         .map_err(|e| ServeError::Backend(format!("TinyG emulator: {e}")))?;
                     _keep_alive = Some(Box::new(emu));
-                    spawn_devices(driver, &m, Arc::clone(&config), Arc::clone(&runs))
+                    spawn_devices(driver, &m, Arc::clone(&config), Arc::clone(&runs), blade)
                 }
             }
         }
@@ -105,6 +120,7 @@ pub async fn serve(
         device: device.clone(),
         runs,
         config,
+        max_level_um,
     };
     let (http_stop, http_stopped) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(

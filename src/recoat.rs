@@ -1,7 +1,6 @@
 //! Recoat parameters: the request as an operator sends it, its validation
 //! against the configured limits, and the blade voltages for a pass.
 
-use hal::piezo::PiezoVolts;
 use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
@@ -62,7 +61,7 @@ impl RecoatRequest {
     ///
     /// # Errors
     /// The first field out of range, with its allowed range.
-    pub fn validate(&self, config: &Config) -> Result<RecoatParams, FieldError> {
+    pub fn validate(&self, config: &Config, max_level_um: f64) -> Result<RecoatParams, FieldError> {
         let vmax = config.axis.max_velocity_mm_s;
         field(
             "velocity_mm_s",
@@ -88,7 +87,7 @@ impl RecoatRequest {
         let blade_height_um = self
             .blade_height_um
             .unwrap_or(config.recoat.blade_height_um);
-        let reach = config.max_blade_height_um();
+        let reach = max_level_um;
         field(
             "blade_height_um",
             blade_height_um,
@@ -102,27 +101,6 @@ impl RecoatRequest {
             blade_height_um,
         })
     }
-}
-
-/// DAQ voltages that put both ends of the blade mount at `height_um`,
-/// approached from 0 V, using the rising-voltage transfer functions (the
-/// thesis's open-loop method).
-pub fn blade_volts(config: &Config, height_um: f64) -> PiezoVolts {
-    let p = &config.piezo;
-    PiezoVolts {
-        left_v: (height_um / (p.rise_left_um_per_v * p.amplifier_gain)).clamp(0.0, 10.0),
-        right_v: (height_um / (p.rise_right_um_per_v * p.amplifier_gain)).clamp(0.0, 10.0),
-    }
-}
-
-/// The blade-mount heights (left, right, µm down) that `volts` give on the
-/// rising branch: an open-loop estimate, not a measurement.
-pub fn estimated_heights_um(config: &Config, volts: PiezoVolts) -> (f64, f64) {
-    let p = &config.piezo;
-    (
-        volts.left_v * p.rise_left_um_per_v * p.amplifier_gain,
-        volts.right_v * p.rise_right_um_per_v * p.amplifier_gain,
-    )
 }
 
 #[cfg(test)]
@@ -141,7 +119,9 @@ mod tests {
     #[test]
     fn defaults_come_from_the_config() {
         let c = Config::default();
-        let p = req(100.0, 50.0).validate(&c).unwrap();
+        let p = req(100.0, 50.0)
+            .validate(&c, c.max_blade_height_um())
+            .unwrap();
         assert_eq!(p.travel_mm, 310.0);
         assert_eq!(p.blade_height_um, 30.0);
     }
@@ -157,24 +137,22 @@ mod tests {
             (req(100.0, 500.0), "layer_um"),
             (req(100.0, 19.9), "layer_um"),
         ] {
-            assert_eq!(r.validate(&c).unwrap_err().field, f);
+            assert_eq!(
+                r.validate(&c, c.max_blade_height_um()).unwrap_err().field,
+                f
+            );
         }
         let mut r = req(10.0, 50.0);
         r.travel_mm = Some(321.0);
-        assert_eq!(r.validate(&c).unwrap_err().field, "travel_mm");
+        assert_eq!(
+            r.validate(&c, c.max_blade_height_um()).unwrap_err().field,
+            "travel_mm"
+        );
         r.travel_mm = None;
         r.blade_height_um = Some(70.0);
-        assert_eq!(r.validate(&c).unwrap_err().field, "blade_height_um");
-    }
-
-    #[test]
-    fn blade_volts_invert_the_rising_transfer_function() {
-        // 30 µm / (0.4545 µm/V · 15) = 4.400 V; right 30 / (0.5102 · 15) = 3.920 V.
-        let c = Config::default();
-        let v = blade_volts(&c, 30.0);
-        assert!((v.left_v - 4.4004).abs() < 1e-3, "{v:?}");
-        assert!((v.right_v - 3.9200).abs() < 1e-3, "{v:?}");
-        let (l, r) = estimated_heights_um(&c, v);
-        assert!((l - 30.0).abs() < 1e-9 && (r - 30.0).abs() < 1e-9);
+        assert_eq!(
+            r.validate(&c, c.max_blade_height_um()).unwrap_err().field,
+            "blade_height_um"
+        );
     }
 }

@@ -42,7 +42,8 @@ async fn rig() -> Rig {
         platform: machine.platform(),
         clock: machine.clock(),
     };
-    let (handle, _join) = device::spawn(devices, Arc::new(config), Arc::clone(&runs));
+    let blade = recoater::blade::Blade::load(&config, dir.path()).unwrap();
+    let (handle, _join) = device::spawn(devices, Arc::new(config), Arc::clone(&runs), blade);
     Rig {
         machine,
         emu,
