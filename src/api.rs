@@ -98,6 +98,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/stop", post(stop))
         .route("/api/v1/alarm/clear", post(clear_alarm))
         .route("/api/v1/blade", get(get_blade).put(put_blade))
+        .route("/api/v1/home", post(home))
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .with_state(state)
 }
@@ -218,4 +219,9 @@ async fn put_blade(
         ));
     }
     Ok(Json(s.device.set_blade(req.height_um, req.tilt_um).await?))
+}
+
+async fn home(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
+    s.device.home().await?;
+    Ok(Json(json!({ "homed": true })))
 }

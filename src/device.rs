@@ -185,6 +185,11 @@ pub enum Command {
         /// The blade afterwards, or why not.
         reply: oneshot::Sender<Result<BladeReport, BladeError>>,
     },
+    /// Home the axis (blade raised first).
+    Home {
+        /// The result.
+        reply: oneshot::Sender<Result<(), StartError>>,
+    },
     /// Clear a motion-controller alarm.
     ClearAlarm {
         /// The result.
@@ -236,6 +241,19 @@ impl DeviceHandle {
         let (reply, rx) = oneshot::channel();
         self.tx
             .send(Command::ClearAlarm { reply })
+            .await
+            .map_err(|_| StartError::Unavailable)?;
+        rx.await.map_err(|_| StartError::Unavailable)?
+    }
+
+    /// Homes the axis with the blade raised.
+    ///
+    /// # Errors
+    /// [`StartError`].
+    pub async fn home(&self) -> Result<(), StartError> {
+        let (reply, rx) = oneshot::channel();
+        self.tx
+            .send(Command::Home { reply })
             .await
             .map_err(|_| StartError::Unavailable)?;
         rx.await.map_err(|_| StartError::Unavailable)?
@@ -414,6 +432,10 @@ where
                     let r = self.move_blade(height_um, tilt_um).await;
                     let _ = reply.send(r.map(|()| self.status.blade.clone()));
                 }
+                Some(Command::Home { reply }) => {
+                    let r = self.home_axis().await;
+                    let _ = reply.send(r);
+                }
                 Some(Command::ClearAlarm { reply }) => {
                     let r = self
                         .dev
@@ -449,6 +471,41 @@ where
         self.status.phase = None;
         self.publish();
         tracing::info!("device task ended in the safe state");
+    }
+
+    /// Raises the blade and runs a homing cycle.
+    async fn home_axis(&mut self) -> Result<(), StartError> {
+        self.ready_for_motion().await?;
+        self.raise_blade()
+            .await
+            .map_err(|e| StartError::NotReady(format!("piezo: {e}")))?;
+        self.dev
+            .stepper
+            .home()
+            .await
+            .map_err(|e| StartError::NotReady(format!("homing: {e}")))?;
+        loop {
+            let s = self
+                .dev
+                .stepper
+                .status()
+                .await
+                .map_err(|e| StartError::NotReady(format!("stepper status: {e}")))?;
+            self.publish_axis(&s);
+            if s.state.is_fault() {
+                return Err(StartError::Alarm(format!("state {:?}", s.state)));
+            }
+            if s.state.is_idle() {
+                return if s.homed {
+                    Ok(())
+                } else {
+                    Err(StartError::NotReady(
+                        "the homing cycle did not complete".into(),
+                    ))
+                };
+            }
+            self.dev.clock.sleep(POLL).await;
+        }
     }
 
     /// Refuses to start motion on an axis that is unreachable or alarmed.
@@ -608,6 +665,9 @@ where
                 }
                 Ok(Command::SetBlade { reply, .. }) => {
                     let _ = reply.send(Err(BladeError::Busy(run)));
+                }
+                Ok(Command::Home { reply }) => {
+                    let _ = reply.send(Err(StartError::Busy(run)));
                 }
                 Ok(Command::Stop { reply }) => return Err(Abort::Stop(reply)),
                 Ok(Command::Shutdown) | Err(mpsc::error::TryRecvError::Disconnected) => {

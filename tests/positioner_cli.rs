@@ -213,3 +213,33 @@ fn bad_files_exit_2_naming_file_line_and_column() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("m2.json:1: column"));
 }
+
+#[test]
+fn plot_writes_an_svg_of_the_loop_and_the_model() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path();
+    ok(&recoater(p, &["positioner", "simulate", "--out", "s.csv"]));
+    ok(&recoater(
+        p,
+        &["positioner", "fit", "s.csv", "--out", "m.json"],
+    ));
+    ok(&recoater(
+        p,
+        &[
+            "positioner",
+            "plot",
+            "--model",
+            "m.json",
+            "--sweep",
+            "s.csv",
+            "--out",
+            "loop.svg",
+        ],
+    ));
+    let svg = std::fs::read_to_string(p.join("loop.svg")).unwrap();
+    assert!(
+        svg.starts_with("<svg") && svg.contains("<polyline"),
+        "an SVG with lines"
+    );
+    assert!(svg.contains("DAQ voltage"), "axis labels drawn");
+}
