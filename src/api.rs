@@ -99,6 +99,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/alarm/clear", post(clear_alarm))
         .route("/api/v1/blade", get(get_blade).put(put_blade))
         .route("/api/v1/home", post(home))
+        .route("/api/v1/blade/identify", post(identify))
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .with_state(state)
 }
@@ -224,4 +225,10 @@ async fn put_blade(
 async fn home(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
     s.device.home().await?;
     Ok(Json(json!({ "homed": true })))
+}
+
+async fn identify(
+    State(s): State<AppState>,
+) -> Result<Json<crate::device::IdentifyReport>, ApiError> {
+    Ok(Json(s.device.identify().await?))
 }

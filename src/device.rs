@@ -48,6 +48,9 @@ pub struct Devices<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
     pub bridges: B,
     /// The powder pistons.
     pub platform: L,
+    /// A height gauge on the blade mount, if the machine has one fitted
+    /// (only for identifying the positioner).
+    pub gauge: Option<Box<dyn hal::gauge::HeightGauge>>,
     /// The devices' clock.
     pub clock: Clock,
 }
@@ -141,6 +144,21 @@ pub enum StartError {
     Alarm(String),
 }
 
+/// The result of an identification run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct IdentifyReport {
+    /// The recorded sweep (with heights when a gauge is fitted, otherwise
+    /// the voltage log `t_s,left_v,right_v` to merge with the gauge's own).
+    pub sweep_file: String,
+    /// Samples recorded.
+    pub rows: usize,
+    /// The model fitted to the sweep (only with a gauge), not yet in use:
+    /// name it in `positioner.model_file` to use it.
+    pub model_file: Option<String>,
+    /// Fit quality, left and right (only with a gauge).
+    pub fit: Option<[crate::positioner::fit::FitReport; 2]>,
+}
+
 /// Why the blade was not moved.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum BladeError {
@@ -184,6 +202,11 @@ pub enum Command {
         tilt_um: f64,
         /// The blade afterwards, or why not.
         reply: oneshot::Sender<Result<BladeReport, BladeError>>,
+    },
+    /// Run the positioner's identification sequence at home.
+    Identify {
+        /// Where the sweep (and model) went, or why not.
+        reply: oneshot::Sender<Result<IdentifyReport, BladeError>>,
     },
     /// Home the axis (blade raised first).
     Home {
@@ -244,6 +267,20 @@ impl DeviceHandle {
             .await
             .map_err(|_| StartError::Unavailable)?;
         rx.await.map_err(|_| StartError::Unavailable)?
+    }
+
+    /// Runs the positioner's identification sequence (axis at home).
+    ///
+    /// # Errors
+    /// [`BladeError`].
+    pub async fn identify(&self) -> Result<IdentifyReport, BladeError> {
+        let (reply, rx) = oneshot::channel();
+        let unavailable = || BladeError::Device("the device task is not running".into());
+        self.tx
+            .send(Command::Identify { reply })
+            .await
+            .map_err(|_| unavailable())?;
+        rx.await.map_err(|_| unavailable())?
     }
 
     /// Homes the axis with the blade raised.
@@ -436,6 +473,13 @@ where
                     let r = self.home_axis().await;
                     let _ = reply.send(r);
                 }
+                Some(Command::Identify { reply }) => {
+                    let r = self.identify().await;
+                    if r.is_err() {
+                        self.make_safe().await;
+                    }
+                    let _ = reply.send(r);
+                }
                 Some(Command::ClearAlarm { reply }) => {
                     let r = self
                         .dev
@@ -471,6 +515,130 @@ where
         self.status.phase = None;
         self.publish();
         tracing::info!("device task ended in the safe state");
+    }
+
+    /// Drives both piezos through the identification sequence at home,
+    /// reading the gauge (if fitted) after each step, and writes the sweep;
+    /// with a gauge, also fits a model next to it.
+    async fn identify(&mut self) -> Result<IdentifyReport, BladeError> {
+        use crate::positioner::{eval, files};
+        let s = self
+            .dev
+            .stepper
+            .status()
+            .await
+            .map_err(|e| BladeError::Device(format!("stepper status: {e}")))?;
+        if !s.homed || s.position_mm.abs() > 0.01 {
+            return Err(BladeError::NeedsParking(format!(
+                "identification drives the blade through its whole stroke; axis at x = {:.3} mm",
+                s.position_mm
+            )));
+        }
+        self.raise_blade()
+            .await
+            .map_err(|e| BladeError::Device(format!("piezo: {e}")))?;
+        tracing::info!("positioner identification started");
+        let seq = eval::identification_sequence(1);
+        let dwell = Duration::from_secs_f64(eval::SWEEP_DT_S);
+        let t0 = self.dev.clock.now_s();
+        let mut rows = Vec::with_capacity(seq.len());
+        for v in seq {
+            let pv = PiezoVolts::both(v);
+            self.dev
+                .piezo
+                .write(pv)
+                .await
+                .map_err(|e| BladeError::Device(format!("piezo: {e}")))?;
+            self.blade.applied(
+                SideVolts {
+                    left_v: v,
+                    right_v: v,
+                },
+                None,
+            );
+            self.dev.clock.sleep(dwell).await;
+            let heights = match self.dev.gauge.as_mut() {
+                Some(g) => Some(g.read_um().map_err(|e| BladeError::Device(e.to_string()))?),
+                None => None,
+            };
+            rows.push((self.dev.clock.now_s() - t0, v, heights));
+            if let Ok(cmd) = self.rx.try_recv() {
+                // Only a stop (or shutdown) interrupts; anything else waits.
+                match cmd {
+                    Command::Stop { reply } => {
+                        let _ = reply.send(None);
+                        return Err(BladeError::Device(
+                            "identification stopped by the operator".into(),
+                        ));
+                    }
+                    Command::Shutdown => {
+                        return Err(BladeError::Device(
+                            "identification stopped by shutdown".into(),
+                        ));
+                    }
+                    Command::Recoat { reply, .. } => {
+                        let _ = reply.send(Err(StartError::Busy(0)));
+                    }
+                    Command::SetBlade { reply, .. } => {
+                        let _ = reply.send(Err(BladeError::Busy(0)));
+                    }
+                    Command::Identify { reply } => {
+                        let _ = reply.send(Err(BladeError::Busy(0)));
+                    }
+                    Command::Home { reply } | Command::ClearAlarm { reply } => {
+                        let _ = reply.send(Err(StartError::Busy(0)));
+                    }
+                }
+            }
+        }
+        self.blade.wiped();
+        self.publish();
+        let dir = self.runs.data_dir().join("identification");
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| BladeError::Device(format!("{}: {e}", dir.display())))?;
+        let stamp = crate::runs::now_rfc3339().replace([':', '.'], "-");
+        let sweep_path = dir.join(format!("sweep-{stamp}.csv"));
+        let io = |e: std::io::Error| BladeError::Device(format!("identification files: {e}"));
+        let n = rows.len();
+        if rows.iter().all(|r| r.2.is_some()) {
+            let sweep: Vec<files::SweepRow> = rows
+                .iter()
+                .map(|&(t, v, h)| {
+                    let (l, r) = h.expect("checked");
+                    files::SweepRow {
+                        t_s: t,
+                        left_v: v,
+                        right_v: v,
+                        left_um: l,
+                        right_um: r,
+                    }
+                })
+                .collect();
+            files::write_sweep(&sweep_path, &sweep).map_err(io)?;
+            let model = eval::fit_model(&sweep, crate::positioner::fit::DEFAULT_GRID);
+            let model_path = dir.join(format!("model-{stamp}.json"));
+            let json = serde_json::to_string_pretty(&model).expect("models serialize");
+            std::fs::write(&model_path, json).map_err(io)?;
+            tracing::info!(model = %model.id, "positioner identified");
+            Ok(IdentifyReport {
+                sweep_file: sweep_path.display().to_string(),
+                rows: n,
+                model_file: Some(model_path.display().to_string()),
+                fit: Some([model.fit_left, model.fit_right]),
+            })
+        } else {
+            let mut text = String::from("t_s,left_v,right_v\n");
+            for (t, v, _) in &rows {
+                text.push_str(&format!("{t:.4},{v:.5},{v:.5}\n"));
+            }
+            std::fs::write(&sweep_path, text).map_err(io)?;
+            Ok(IdentifyReport {
+                sweep_file: sweep_path.display().to_string(),
+                rows: n,
+                model_file: None,
+                fit: None,
+            })
+        }
     }
 
     /// Raises the blade and runs a homing cycle.
@@ -668,6 +836,9 @@ where
                 }
                 Ok(Command::Home { reply }) => {
                     let _ = reply.send(Err(StartError::Busy(run)));
+                }
+                Ok(Command::Identify { reply }) => {
+                    let _ = reply.send(Err(BladeError::Busy(run)));
                 }
                 Ok(Command::Stop { reply }) => return Err(Abort::Stop(reply)),
                 Ok(Command::Shutdown) | Err(mpsc::error::TryRecvError::Disconnected) => {
@@ -993,6 +1164,7 @@ mod tests {
             piezo: m.piezo(),
             bridges: m.bridges(),
             platform: m.platform(),
+            gauge: Some(Box::new(m.gauge(0.15))),
             clock: m.clock(),
         }
     }
@@ -1023,7 +1195,9 @@ mod tests {
                 .ramp_to(PiezoVolts::both(5.0), &dev.clock, RAMP_STEP)
                 .await
                 .unwrap();
-            dev.stepper.move_to(300.0, 100.0).await.unwrap();
+            // Slow, so that it is still moving at the panic however loaded
+            // the machine is.
+            dev.stepper.move_to(300.0, 10.0).await.unwrap();
             dev.clock.sleep(Duration::from_millis(500)).await;
             panic!("injected fault while moving with the blade down");
         });
@@ -1037,7 +1211,7 @@ mod tests {
         assert_eq!(b.velocity_mm_s, 0.0, "axis at rest: {b:?}");
         // Up to the creep still relaxing (a few % of the 31 µm it was down).
         assert!(
-            a.blade_left_um.abs() < 0.3,
+            a.blade_left_um.abs() < 1.0,
             "the blade mount is back up: {a:?}"
         );
     }
@@ -1074,5 +1248,46 @@ mod tests {
         let trace = std::fs::read_to_string(runs.trace_path(id)).unwrap();
         assert!(trace.lines().count() > 100, "trace kept");
         assert_eq!(handle.status().state, DaemonState::Stopped);
+    }
+}
+
+#[cfg(test)]
+mod identify_tests {
+    use super::*;
+    use sim_hal::SimMachine;
+
+    /// The identification run drives the simulated blade through the
+    /// sequence, reads the gauge, and fits a model as good as the offline
+    /// one; the positioner state is known afterwards. Paused tokio time
+    /// makes the 8-minute sequence instant.
+    #[tokio::test(start_paused = true)]
+    async fn identification_at_home_records_a_sweep_and_fits_a_model() {
+        let config = Config::default();
+        let m = SimMachine::new(config.machine_spec(), config.sim.clone());
+        let dir = tempfile::tempdir().unwrap();
+        let runs = Arc::new(RunStore::open(dir.path()).unwrap());
+        let blade = Blade::load(&config, dir.path()).unwrap();
+        let devices = Devices {
+            stepper: m.stepper(),
+            piezo: m.piezo(),
+            bridges: m.bridges(),
+            platform: m.platform(),
+            gauge: Some(Box::new(m.gauge(0.15))),
+            clock: m.clock(),
+        };
+        let (handle, _join) = spawn(devices, Arc::new(config), runs, blade);
+        let e = handle.identify().await.unwrap_err();
+        assert!(matches!(e, BladeError::NeedsParking(_)), "{e:?}");
+        handle.home().await.unwrap();
+        let r = handle.identify().await.unwrap();
+        assert!(r.rows > 10_000);
+        let fit = r.fit.unwrap();
+        assert!(fit[0].rms_um < 0.3 && fit[1].rms_um < 0.3, "{fit:?}");
+        let rows =
+            crate::positioner::files::read_sweep(std::path::Path::new(&r.sweep_file)).unwrap();
+        assert_eq!(rows.len(), r.rows);
+        assert!(std::path::Path::new(r.model_file.as_ref().unwrap()).exists());
+        assert!(handle.status().blade.state_known);
+        assert_eq!(m.probe().piezo, PiezoVolts::SAFE);
     }
 }

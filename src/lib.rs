@@ -53,6 +53,7 @@ fn spawn_devices<S: hal::stepper::Stepper + 'static>(
         piezo: m.piezo(),
         bridges: m.bridges(),
         platform: m.platform(),
+        gauge: Some(Box::new(m.gauge(0.15))),
         clock: m.clock(),
     };
     device::spawn(devices, config, runs, blade)

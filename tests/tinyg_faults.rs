@@ -40,6 +40,7 @@ async fn rig() -> Rig {
         piezo: machine.piezo(),
         bridges: machine.bridges(),
         platform: machine.platform(),
+        gauge: None,
         clock: machine.clock(),
     };
     let blade = recoater::blade::Blade::load(&config, dir.path()).unwrap();

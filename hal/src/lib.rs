@@ -16,6 +16,7 @@
 
 pub mod bridge;
 pub mod clock;
+pub mod gauge;
 pub mod piezo;
 pub mod platform;
 pub mod stepper;

@@ -348,6 +348,15 @@ impl SimMachine {
         }
     }
 
+    /// A profilometer on the blade mount with `noise_um` rms noise.
+    pub fn gauge(&self, noise_um: f64) -> SimGauge {
+        SimGauge {
+            shared: self.shared.clone(),
+            rng: StdRng::seed_from_u64(self.shared.params.seed ^ 0x9e37_79b9),
+            noise: Normal::new(0.0, noise_um.max(0.0)).expect("finite noise"),
+        }
+    }
+
     /// The powder pistons.
     pub fn platform(&self) -> SimPlatform {
         SimPlatform {
@@ -573,6 +582,24 @@ impl BridgeInput for SimBridges {
     async fn stop(&mut self) -> Result<(), SimError> {
         self.running = None;
         Ok(())
+    }
+}
+
+/// The simulated profilometer: the plant's true heights plus noise.
+pub struct SimGauge {
+    shared: Shared,
+    rng: StdRng,
+    noise: Normal<f64>,
+}
+
+impl hal::gauge::HeightGauge for SimGauge {
+    fn read_um(&mut self) -> Result<(f64, f64), hal::gauge::GaugeError> {
+        let now = self.shared.now();
+        let p = self.shared.plant();
+        Ok((
+            p.left.displacement_at(now) + self.noise.sample(&mut self.rng),
+            p.right.displacement_at(now) + self.noise.sample(&mut self.rng),
+        ))
     }
 }
 
