@@ -517,11 +517,8 @@ where
         tracing::info!("device task ended in the safe state");
     }
 
-    /// Drives both piezos through the identification sequence at home,
-    /// reading the gauge (if fitted) after each step, and writes the sweep;
-    /// with a gauge, also fits a model next to it.
-    async fn identify(&mut self) -> Result<IdentifyReport, BladeError> {
-        use crate::positioner::{eval, files};
+    /// Refuses unless the axis is homed and at x = 0, off the powder.
+    async fn require_parked(&mut self, why: &str) -> Result<(), BladeError> {
         let s = self
             .dev
             .stepper
@@ -530,10 +527,21 @@ where
             .map_err(|e| BladeError::Device(format!("stepper status: {e}")))?;
         if !s.homed || s.position_mm.abs() > 0.01 {
             return Err(BladeError::NeedsParking(format!(
-                "identification drives the blade through its whole stroke; axis at x = {:.3} mm",
+                "{why}; axis {} at x = {:.3} mm",
+                if s.homed { "homed" } else { "not homed" },
                 s.position_mm
             )));
         }
+        Ok(())
+    }
+
+    /// Drives both piezos through the identification sequence at home,
+    /// reading the gauge (if fitted) after each step, and writes the sweep;
+    /// with a gauge, also fits a model next to it.
+    async fn identify(&mut self) -> Result<IdentifyReport, BladeError> {
+        use crate::positioner::{eval, files};
+        self.require_parked("identification drives the blade through its whole stroke")
+            .await?;
         self.raise_blade()
             .await
             .map_err(|e| BladeError::Device(format!("piezo: {e}")))?;
@@ -702,19 +710,8 @@ where
     async fn move_blade(&mut self, height_um: f64, tilt_um: f64) -> Result<(), BladeError> {
         self.blade.plan(height_um, tilt_um)?;
         if !self.blade.state_known() {
-            let s = self
-                .dev
-                .stepper
-                .status()
-                .await
-                .map_err(|e| BladeError::Device(format!("stepper status: {e}")))?;
-            if !s.homed || s.position_mm.abs() > 0.01 {
-                return Err(BladeError::NeedsParking(format!(
-                    "axis {} at x = {:.3} mm",
-                    if s.homed { "homed" } else { "not homed" },
-                    s.position_mm
-                )));
-            }
+            self.require_parked("the hysteretic state is unknown")
+                .await?;
             tracing::info!("positioner wipe-out: 0 V -> 10 V -> 0 V at home");
             for v in [10.0, 0.0] {
                 if let Err(e) = self.ramp(PiezoVolts::both(v)).await {
