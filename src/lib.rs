@@ -6,6 +6,7 @@ pub mod api;
 pub mod blade;
 pub mod config;
 pub mod device;
+pub mod force;
 pub mod positioner;
 pub mod recoat;
 pub mod runs;

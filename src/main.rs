@@ -50,6 +50,77 @@ enum Cmd {
         #[command(subcommand)]
         command: PosCmd,
     },
+    /// Fit and apply the strain-bridge force calibration.
+    Force {
+        #[command(subcommand)]
+        command: ForceCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum ForceCmd {
+    /// Fit a calibration to weight readings.
+    Fit {
+        /// Calibration sessions (`t_s,mass_g,axis,position,normal_left_uv,…`).
+        #[arg(required = true)]
+        cal: Vec<PathBuf>,
+        /// Calibration file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Convert bridge signals to forces and load position.
+    Apply {
+        /// Calibration file.
+        #[arg(long)]
+        cal: PathBuf,
+        /// Bridge signals (the four `*_uv` columns; others are ignored).
+        input: PathBuf,
+        /// Forces file to write (`fx_n,fz_n,position`).
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn force_cmd(cmd: &ForceCmd) -> Result<String, (u8, String)> {
+    use recoater::force::{Calibration, files};
+    match cmd {
+        ForceCmd::Fit { cal, out } => {
+            let mut points = Vec::new();
+            for f in cal {
+                points.extend(files::read_cal(f).map_err(|e| (2, e.to_string()))?);
+            }
+            let sources = cal.iter().map(|p| p.display().to_string()).collect();
+            let c = Calibration::fit(&points, sources).map_err(|e| (2, e.to_string()))?;
+            let json = serde_json::to_string_pretty(&c).expect("calibrations serialize");
+            let tmp = out.with_extension("tmp");
+            std::fs::write(&tmp, json)
+                .and_then(|_| std::fs::rename(&tmp, out))
+                .map_err(|e| (1, format!("{}: {e}", out.display())))?;
+            Ok(format!(
+                "calibration {}: condition number {:.1}; residual RMS {:.3} % of full scale (worst bridge)",
+                c.id,
+                c.condition,
+                c.rows.iter().map(|r| r.rms_pct_fs).fold(0.0f64, f64::max)
+            ))
+        }
+        ForceCmd::Apply { cal, input, out } => {
+            let text =
+                std::fs::read_to_string(cal).map_err(|e| (2, format!("{}: {e}", cal.display())))?;
+            let c: Calibration = serde_json::from_str(&text).map_err(|e| {
+                (
+                    2,
+                    format!(
+                        "{}:{}: column {}: not a calibration: {e}",
+                        cal.display(),
+                        e.line(),
+                        e.column()
+                    ),
+                )
+            })?;
+            let n = files::apply(&c, input, out).map_err(|e| (2, e.to_string()))?;
+            Ok(format!("{n} rows converted with calibration {}", c.id))
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -191,8 +262,20 @@ fn main() -> ExitCode {
             }
         };
     }
+    if let Cmd::Force { command } = &cli.command {
+        return match force_cmd(command) {
+            Ok(msg) => {
+                println!("{msg}");
+                ExitCode::SUCCESS
+            }
+            Err((code, msg)) => {
+                eprintln!("recoater: {msg}");
+                ExitCode::from(code)
+            }
+        };
+    }
     let result = match cli.command {
-        Cmd::Positioner { .. } => unreachable!("handled above"),
+        Cmd::Positioner { .. } | Cmd::Force { .. } => unreachable!("handled above"),
         Cmd::CheckConfig { file } => load(&file).map(|c| {
             println!("{}: ok (backend {:?})", file.display(), c.machine.backend);
         }),
