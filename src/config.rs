@@ -63,6 +63,8 @@ pub struct Config {
     pub recoat: RecoatConfig,
     /// The blade positioner.
     pub positioner: PositionerConfig,
+    /// The collision monitor.
+    pub collision: CollisionConfig,
     /// TinyG serial line (hardware backend).
     pub tinyg: Option<TinygConfig>,
     /// DAQ channel names (hardware backend).
@@ -227,6 +229,28 @@ impl Default for RecoatConfig {
             layer_max_um: 200.0,
             blade_height_um: 30.0,
             tare_s: 0.2,
+        }
+    }
+}
+
+/// The collision monitor: limits on the blade forces during a pass.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CollisionConfig {
+    /// Largest |Fx| allowed, N.
+    pub max_fx_n: f64,
+    /// Largest |Fz| allowed, N.
+    pub max_fz_n: f64,
+    /// Fastest allowed rise of |F| between samples, N/s.
+    pub max_rate_n_per_s: f64,
+}
+
+impl Default for CollisionConfig {
+    fn default() -> Self {
+        Self {
+            max_fx_n: 1.0,
+            max_fz_n: 1.0,
+            max_rate_n_per_s: 500.0,
         }
     }
 }
@@ -416,6 +440,19 @@ impl Config {
             r.tare_s,
             r.tare_s > 0.0 && r.tare_s <= 10.0,
             "must be in 0 < t <= 10 s",
+        )?;
+        let c = &self.collision;
+        for (key, v) in [
+            ("collision.max_fx_n", c.max_fx_n),
+            ("collision.max_fz_n", c.max_fz_n),
+        ] {
+            check(key, v, v > 0.0 && v <= 100.0, "must be in 0 < F <= 100 N")?;
+        }
+        check(
+            "collision.max_rate_n_per_s",
+            c.max_rate_n_per_s,
+            c.max_rate_n_per_s > 0.0,
+            "must be > 0 N/s",
         )?;
         match self.machine.backend {
             Backend::Sim => self.validate_sim()?,

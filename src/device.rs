@@ -383,6 +383,7 @@ enum Abort {
     Shutdown,
     Fault(String),
     Disconnected(String),
+    Collision(String),
 }
 
 fn fault<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> Abort {
@@ -396,6 +397,56 @@ fn axis<E: stepper::Error>(what: &'static str) -> impl FnOnce(E) -> Abort {
             Abort::Disconnected(format!("{what}: {e}"))
         }
         _ => Abort::Fault(format!("{what}: {e}")),
+    }
+}
+
+/// Watches the forces of a pass against the configured limits.
+struct CollisionMonitor {
+    max_fx: f64,
+    max_fz: f64,
+    max_rate: f64,
+    last: Option<(f64, f64)>,
+}
+
+impl CollisionMonitor {
+    fn new(c: &crate::config::CollisionConfig) -> Self {
+        Self {
+            max_fx: c.max_fx_n,
+            max_fz: c.max_fz_n,
+            max_rate: c.max_rate_n_per_s,
+            last: None,
+        }
+    }
+
+    /// The reason to stop, if this sample crosses a limit.
+    fn check(&mut self, t_s: f64, fx: f64, fz: f64) -> Option<String> {
+        let mag = fx.hypot(fz);
+        let rate = self
+            .last
+            .filter(|(t0, _)| t_s > *t0)
+            .map(|(t0, m0)| (mag - m0) / (t_s - t0));
+        self.last = Some((t_s, mag));
+        if fx.abs() > self.max_fx {
+            return Some(format!(
+                "|Fx| = {:.3} N exceeds {:.3} N",
+                fx.abs(),
+                self.max_fx
+            ));
+        }
+        if fz.abs() > self.max_fz {
+            return Some(format!(
+                "|Fz| = {:.3} N exceeds {:.3} N",
+                fz.abs(),
+                self.max_fz
+            ));
+        }
+        match rate {
+            Some(r) if r > self.max_rate => Some(format!(
+                "|F| rose at {r:.0} N/s, faster than {:.0} N/s",
+                self.max_rate
+            )),
+            _ => None,
+        }
     }
 }
 
@@ -932,6 +983,10 @@ where
                 self.status.last_error = Some(m.clone());
                 (RunState::Disconnected, Some(m), None, false)
             }
+            Err(Abort::Collision(m)) => {
+                self.status.last_error = Some(m.clone());
+                (RunState::Collision, Some(m), None, false)
+            }
         };
         let summary = ctx.acc.summary();
         let (lost, range) = (ctx.lost_samples, ctx.piezo_range);
@@ -1059,7 +1114,16 @@ where
             .move_to(params.travel_mm, params.velocity_mm_s)
             .await
             .map_err(axis("pass move"))?;
-        let cal = &config.calibration;
+        let cal = config.calibration.clone();
+        // Normal calibration is per N of downward load; report the push of
+        // the powder, positive up.
+        let forces = move |uv: &[f64; 4]| {
+            (
+                (uv[2] + uv[3]) / cal.shear_uv_per_n,
+                -(uv[0] + uv[1]) / cal.normal_uv_per_n,
+            )
+        };
+        let mut monitor = CollisionMonitor::new(&config.collision);
         let mut decimator = Decimator::new(config.bridges.decimation);
         let mut samples: Vec<BridgeSample> = Vec::new();
         // Samples wait here until an axis report at or after their time
@@ -1069,6 +1133,40 @@ where
         loop {
             let block = self.read_block(ctx).await?;
             decimator.push(&block, &mut samples);
+            // The collision monitor looks at every sample as soon as it is
+            // decimated, before it waits for its position.
+            let mut hit = None;
+            for smp in samples.iter().filter(|s| s.t_s >= t_rec0) {
+                let (fx, fz) = forces(&tare.apply(smp.uv));
+                if let Some(why) = monitor.check(smp.t_s, fx, fz) {
+                    hit = Some(why);
+                    break;
+                }
+            }
+            if let Some(why) = hit {
+                // Feedhold first (fastest), then the blade up; make_safe
+                // repeats both and waits for the axis to stop.
+                let _ = self.dev.stepper.feedhold().await;
+                let _ = self.raise_blade().await;
+                tracing::warn!(run = id, "collision: {why}");
+                pending.extend(samples.drain(..).filter(|s| s.t_s >= t_rec0));
+                let cur = self.dev.stepper.status().await.unwrap_or(prev);
+                let trace = ctx.trace.as_mut().expect("trace open during the pass");
+                for s in pending.drain(..) {
+                    let uv = tare.apply(s.uv);
+                    let (fx_n, fz_n) = forces(&uv);
+                    ctx.acc.add(fx_n, fz_n);
+                    let _ = trace.write(&TraceRow {
+                        t_s: s.t_s - t_rec0,
+                        x_mm: position_at(&prev, &cur, s.t_s),
+                        fx_n,
+                        fz_n,
+                        uv,
+                    });
+                }
+                let _ = trace.flush();
+                return Err(Abort::Collision(why));
+            }
             pending.extend(samples.drain(..).filter(|s| s.t_s >= t_rec0));
             let cur = self.poll_axis().await?;
             let stopped = cur.state.is_idle();
@@ -1086,10 +1184,7 @@ where
                 }
                 let s = pending.pop_front().expect("non-empty");
                 let uv = tare.apply(s.uv);
-                // Normal calibration is per N of downward load; report the
-                // push of the powder, positive up.
-                let fz_n = -(uv[0] + uv[1]) / cal.normal_uv_per_n;
-                let fx_n = (uv[2] + uv[3]) / cal.shear_uv_per_n;
+                let (fx_n, fz_n) = forces(&uv);
                 ctx.acc.add(fx_n, fz_n);
                 trace
                     .write(&TraceRow {

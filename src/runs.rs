@@ -31,6 +31,8 @@ pub enum RunState {
     Fault,
     /// Ended because the link to the motion controller was lost.
     Disconnected,
+    /// Stopped by the collision monitor.
+    Collision,
     /// The daemon died while the run was in progress.
     Interrupted,
 }

@@ -131,14 +131,16 @@ pub async fn stepper_feedhold_and_flush_stop_motion<S: Stepper>(mut f: Fixture<S
 pub async fn stepper_resume_completes_the_move<S: Stepper>(mut f: Fixture<S>) {
     let s = &mut f.device;
     home(s, &f.clock).await;
-    s.move_to(60.0, 100.0).await.unwrap();
+    // Long and slow, so the hold lands mid-move however late it comes.
+    let target = 0.5 * s.limits().max_mm;
+    s.move_to(target, 50.0).await.unwrap();
     f.clock.sleep(Duration::from_millis(200)).await;
     s.feedhold().await.unwrap();
     f.clock.sleep(Duration::from_millis(300)).await;
-    assert!(s.status().await.unwrap().position_mm < 59.0);
+    assert!(s.status().await.unwrap().position_mm < target - 10.0);
     s.resume().await.unwrap();
     let st = s.wait_until_idle(&f.clock, POLL).await.unwrap();
-    assert!((st.position_mm - 60.0).abs() < 0.01, "{st:?}");
+    assert!((st.position_mm - target).abs() < 0.01, "{st:?}");
 }
 
 /// `emergency_stop` halts a moving axis without any further command.
@@ -146,7 +148,7 @@ pub async fn stepper_emergency_stop_halts<S: Stepper>(mut f: Fixture<S>) {
     let s = &mut f.device;
     home(s, &f.clock).await;
     let target = 0.8 * s.limits().max_mm;
-    s.move_to(target, 100.0).await.unwrap();
+    s.move_to(target, 50.0).await.unwrap();
     f.clock.sleep(Duration::from_millis(300)).await;
     s.emergency_stop();
     f.clock.sleep(Duration::from_millis(500)).await;

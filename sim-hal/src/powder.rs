@@ -62,6 +62,13 @@ pub struct PowderBed {
     pub dig_stiffness_n_per_um: f64,
     /// Relative amplitude of the force ripple from heap avalanches.
     pub ripple: f64,
+    /// A part standing proud of the powder (a collision hazard): its start
+    /// along the travel, mm; none if absent.
+    pub obstacle_x_mm: Option<f64>,
+    /// Its length along the travel, mm.
+    pub obstacle_length_mm: f64,
+    /// How far it stands above the build surface, µm.
+    pub obstacle_height_um: f64,
 }
 
 impl Default for PowderBed {
@@ -82,6 +89,9 @@ impl Default for PowderBed {
             dose_factor: 1.5,
             dig_stiffness_n_per_um: 0.05,
             ripple: 0.1,
+            obstacle_x_mm: None,
+            obstacle_length_mm: 5.0,
+            obstacle_height_um: 150.0,
         }
     }
 }
@@ -138,8 +148,24 @@ impl PowderBed {
         gap_left_um: f64,
         gap_right_um: f64,
     ) -> BladeLoad {
+        let mut obstacle = BladeLoad::default();
+        if let Some(x0) = self.obstacle_x_mm {
+            if x_mm >= x0 && x_mm < x0 + self.obstacle_length_mm {
+                // The blade tip runs into the part: a stiff contact that
+                // pushes the blade up and holds it back.
+                let pen = self.obstacle_height_um - 0.5 * (gap_left_um + gap_right_um);
+                if pen > 0.0 {
+                    let fz = self.dig_stiffness_n_per_um * pen;
+                    obstacle = BladeLoad {
+                        fx_n: 0.8 * fz,
+                        fz_n: fz,
+                        position: 0.0,
+                    };
+                }
+            }
+        }
         if !self.over_powder(x_mm) || v_mm_s <= 0.0 {
-            return BladeLoad::default();
+            return obstacle;
         }
         let gap = 0.5 * (gap_left_um + gap_right_um);
         let m = self.heap_kg_per_m(x_mm, layer_um, gap);
@@ -167,8 +193,8 @@ impl PowderBed {
             0.0
         };
         BladeLoad {
-            fx_n: (passive + sliding) * scale,
-            fz_n: fz,
+            fx_n: (passive + sliding) * scale + obstacle.fx_n,
+            fz_n: fz + obstacle.fz_n,
             position,
         }
     }
