@@ -596,7 +596,16 @@ impl Emu {
         // Filtered reports: sent when the state changes, otherwise at most
         // every interval and only if a reported value changed.
         let code = Family::TinyG.code(s);
-        let changed = self.last_stat != Some(code);
+        // Coming to rest is reported at once, like a state change.
+        let (_, v_now, _) = self.state(now);
+        let stopped = v_now == 0.0
+            && self
+                .last_report
+                .as_ref()
+                .and_then(|r| r.get("vel"))
+                .and_then(Value::as_f64)
+                .is_some_and(|v| v != 0.0);
+        let changed = self.last_stat != Some(code) || stopped;
         let due = now - self.last_sr >= self.si_ms as f64 / 1000.0;
         if changed || due {
             let r = self.report(now);
