@@ -193,6 +193,9 @@ impl Default for BridgeConfig {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CalibrationConfig {
+    /// A calibration from `recoater force fit`; without one, the combined
+    /// transfer functions below are used.
+    pub file: Option<PathBuf>,
     /// Sum of the two normal bridges, µV per N of downward load.
     pub normal_uv_per_n: f64,
     /// Sum of the two shear bridges, µV per N of shear load.
@@ -202,6 +205,7 @@ pub struct CalibrationConfig {
 impl Default for CalibrationConfig {
     fn default() -> Self {
         Self {
+            file: None,
             normal_uv_per_n: -32.7,
             shear_uv_per_n: 20.9,
         }

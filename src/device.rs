@@ -358,9 +358,20 @@ where
         last_error: None,
     };
     let (status_tx, status_rx) = watch::channel(initial.clone());
+    // `serve` refuses an unusable calibration file before this point.
+    let force_model = Arc::new(
+        crate::force::ForceModel::from_config(&config.calibration).unwrap_or_else(|e| {
+            tracing::error!("{e}; using the combined transfer functions");
+            crate::force::ForceModel::Combined {
+                normal_uv_per_n: config.calibration.normal_uv_per_n,
+                shear_uv_per_n: config.calibration.shear_uv_per_n,
+            }
+        }),
+    );
     let task = Task {
         dev: devices,
         blade,
+        force_model,
         config,
         runs,
         rx,
@@ -471,6 +482,7 @@ impl RunCtx {
 struct Task<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
     dev: Devices<S, P, B, L>,
     blade: Blade,
+    force_model: Arc<crate::force::ForceModel>,
     config: Arc<Config>,
     runs: Arc<RunStore>,
     rx: mpsc::Receiver<Command>,
@@ -939,9 +951,13 @@ where
         self.status.state = DaemonState::Recoating;
         self.status.current_run = Some(id);
         self.publish();
+        let cal_id = self.force_model.id();
+        let blade_model = self.blade.model().id.clone();
         self.store(id, |r| {
             r.state = RunState::Running;
             r.started_at = Some(now_rfc3339());
+            r.calibration_id = Some(cal_id);
+            r.positioner_model_id = Some(blade_model);
         });
         let mut ctx = RunCtx {
             id,
@@ -1114,15 +1130,8 @@ where
             .move_to(params.travel_mm, params.velocity_mm_s)
             .await
             .map_err(axis("pass move"))?;
-        let cal = config.calibration.clone();
-        // Normal calibration is per N of downward load; report the push of
-        // the powder, positive up.
-        let forces = move |uv: &[f64; 4]| {
-            (
-                (uv[2] + uv[3]) / cal.shear_uv_per_n,
-                -(uv[0] + uv[1]) / cal.normal_uv_per_n,
-            )
-        };
+        let force_model = Arc::clone(&self.force_model);
+        let forces = move |uv: &[f64; 4]| force_model.forces(uv);
         let mut monitor = CollisionMonitor::new(&config.collision);
         let mut decimator = Decimator::new(config.bridges.decimation);
         let mut samples: Vec<BridgeSample> = Vec::new();

@@ -71,6 +71,8 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
     let config = Arc::new(config);
+    // Refuse a calibration file that cannot be used before anything starts.
+    force::ForceModel::from_config(&config.calibration).map_err(ServeError::Backend)?;
     let runs = Arc::new(RunStore::open(&config.daemon.data_dir)?);
     let blade =
         blade::Blade::load(&config, &config.daemon.data_dir).map_err(ServeError::Backend)?;

@@ -86,6 +86,12 @@ pub struct RunRecord {
     pub summary: Option<ForceSummary>,
     /// Bridge samples lost to overruns.
     pub lost_samples: u64,
+    /// The force calibration used.
+    #[serde(default)]
+    pub calibration_id: Option<String>,
+    /// The positioner model used.
+    #[serde(default)]
+    pub positioner_model_id: Option<String>,
     /// The trace file, relative to the data directory.
     pub trace_file: String,
     /// Why the run ended if not `completed`.
@@ -199,6 +205,8 @@ impl RunStore {
             tare_uv: None,
             summary: None,
             lost_samples: 0,
+            calibration_id: None,
+            positioner_model_id: None,
             trace_file: format!("runs/{id}/trace.csv"),
             message: None,
         };

@@ -136,3 +136,109 @@ fn bad_and_singular_calibrations_exit_2() {
     let o = recoater(p, &["force", "fit", "bad.csv", "--out", "c.json"]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("bad.csv:1: column `normal_right_uv`"));
 }
+
+/// The daemon records traces with a fitted calibration named in its
+/// configuration, and names it in the run; an unusable file stops it at
+/// start with the file's name.
+#[test]
+fn the_daemon_uses_a_fitted_calibration() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path();
+    std::fs::write(p.join("cal.csv"), cal_csv(&[-1.0, 0.0, 1.0])).unwrap();
+    let o = recoater(p, &["force", "fit", "cal.csv", "--out", "cal.json"]);
+    assert!(o.status.success());
+    let cal: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p.join("cal.json")).unwrap()).unwrap();
+    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(root.join("config/default.toml")).unwrap();
+    let mut cfg: toml::Table = toml::from_str(&text).unwrap();
+    cfg["calibration"].as_table_mut().unwrap().insert(
+        "file".into(),
+        toml::Value::String(p.join("cal.json").display().to_string()),
+    );
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    cfg["daemon"]
+        .as_table_mut()
+        .unwrap()
+        .insert("port".into(), toml::Value::Integer(port.into()));
+    cfg["sim"]
+        .as_table_mut()
+        .unwrap()
+        .insert("time_scale".into(), toml::Value::Float(5.0));
+    std::fs::write(p.join("d.toml"), toml::to_string(&cfg).unwrap()).unwrap();
+    let data = p.join("data");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .current_dir(&root)
+        .args(["serve", "--config"])
+        .arg(p.join("d.toml"))
+        .arg("--data-dir")
+        .arg(&data)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(child.stdout.take().unwrap()),
+        &mut line,
+    )
+    .unwrap();
+    let base = line
+        .trim()
+        .strip_prefix("recoater listening on ")
+        .unwrap()
+        .to_string();
+    let http = reqwest::blocking::Client::new();
+    let r: serde_json::Value = http
+        .post(format!("{base}/api/v1/recoats"))
+        .json(&serde_json::json!({"velocity_mm_s": 150, "layer_um": 50}))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    let id = r["id"].as_u64().unwrap();
+    let t0 = std::time::Instant::now();
+    let run = loop {
+        let run: serde_json::Value = http
+            .get(format!("{base}/api/v1/recoats/{id}"))
+            .send()
+            .unwrap()
+            .json()
+            .unwrap();
+        if run["state"] != "queued" && run["state"] != "running" {
+            break run;
+        }
+        assert!(t0.elapsed().as_secs() < 60);
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let _ = child.kill();
+    let _ = child.wait();
+    assert_eq!(run["state"], "completed", "{run}");
+    assert_eq!(run["calibration_id"], cal["id"]);
+    // The powder pushes back and lifts the blade: both means are positive.
+    assert!(
+        run["summary"]["fx_mean_n"].as_f64().unwrap() > 0.005,
+        "{run}"
+    );
+    assert!(run["summary"]["fz_mean_n"].as_f64().unwrap() > 0.0, "{run}");
+
+    std::fs::write(p.join("cal.json"), "{").unwrap();
+    let o = recoater(
+        &root,
+        &[
+            "serve",
+            "--config",
+            p.join("d.toml").to_str().unwrap(),
+            "--data-dir",
+            data.to_str().unwrap(),
+        ],
+    );
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("cal.json"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

@@ -139,6 +139,20 @@ fn recoat_produces_a_consistent_trace(stepper: &str) {
     let n = run["summary"]["samples"].as_u64().unwrap();
     assert_eq!(n as usize, trace.rows.len());
     assert_eq!(run["lost_samples"], 0);
+    assert!(
+        run["calibration_id"]
+            .as_str()
+            .unwrap()
+            .starts_with("combined("),
+        "{run}"
+    );
+    assert!(
+        run["positioner_model_id"]
+            .as_str()
+            .unwrap()
+            .starts_with("pz-"),
+        "{run}"
+    );
 
     // The cycle ends at home with the blade up.
     let s = d.wait_status(Duration::from_secs(5), |s| s["state"] == "idle");

@@ -426,6 +426,74 @@ impl Calibration {
     }
 }
 
+/// How the daemon turns tared bridge signals into forces.
+#[derive(Debug, Clone)]
+pub enum ForceModel {
+    /// The thesis's combined transfer functions (µV/N: normal per N of
+    /// downward load, shear per N of shear load).
+    Combined {
+        /// Sum of the normal bridges.
+        normal_uv_per_n: f64,
+        /// Sum of the shear bridges.
+        shear_uv_per_n: f64,
+    },
+    /// A fitted calibration.
+    Matrix(Box<Calibration>),
+}
+
+impl ForceModel {
+    /// The configured model: the calibration file if one is named, else the
+    /// combined transfer functions.
+    ///
+    /// # Errors
+    /// A message naming the file if it cannot be read or parsed.
+    pub fn from_config(c: &crate::config::CalibrationConfig) -> Result<Self, String> {
+        match &c.file {
+            None => Ok(ForceModel::Combined {
+                normal_uv_per_n: c.normal_uv_per_n,
+                shear_uv_per_n: c.shear_uv_per_n,
+            }),
+            Some(f) => {
+                let text = std::fs::read_to_string(f)
+                    .map_err(|e| format!("calibration file {}: {e}", f.display()))?;
+                let cal: Calibration = serde_json::from_str(&text)
+                    .map_err(|e| format!("calibration file {}: {e}", f.display()))?;
+                Ok(ForceModel::Matrix(Box::new(cal)))
+            }
+        }
+    }
+
+    /// The id recorded with every run.
+    pub fn id(&self) -> String {
+        match self {
+            ForceModel::Combined {
+                normal_uv_per_n,
+                shear_uv_per_n,
+            } => format!("combined({normal_uv_per_n},{shear_uv_per_n})"),
+            ForceModel::Matrix(c) => c.id.clone(),
+        }
+    }
+
+    /// (Fx against the travel, Fz pushing the blade up), N, from tared
+    /// signals.
+    pub fn forces(&self, uv: &[f64; 4]) -> (f64, f64) {
+        match self {
+            ForceModel::Combined {
+                normal_uv_per_n,
+                shear_uv_per_n,
+            } => (
+                (uv[2] + uv[3]) / shear_uv_per_n,
+                -(uv[0] + uv[1]) / normal_uv_per_n,
+            ),
+            ForceModel::Matrix(c) => {
+                // Calibration loads press down; the trace reports the push up.
+                let l = c.apply(*uv);
+                (l.fx_n, -l.fz_n)
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
