@@ -5,7 +5,9 @@
 use std::path::Path;
 
 use super::{CalPoint, Calibration, G};
-use crate::positioner::files::FileError;
+use crate::positioner::files::{
+    FileError, column as col, err, next_record, number as num, open_csv as reader,
+};
 
 const BRIDGES: [&str; 4] = [
     "normal_left_uv",
@@ -13,54 +15,6 @@ const BRIDGES: [&str; 4] = [
     "shear_left_uv",
     "shear_right_uv",
 ];
-
-fn err(file: &Path, line: u64, column: &str, message: impl Into<String>) -> FileError {
-    FileError {
-        file: file.to_path_buf(),
-        line,
-        column: column.to_string(),
-        message: message.into(),
-    }
-}
-
-fn reader(file: &Path) -> Result<(csv::Reader<std::fs::File>, Vec<String>), FileError> {
-    let mut rdr = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_path(file)
-        .map_err(|e| err(file, 0, "-", format!("cannot read: {e}")))?;
-    let headers = rdr
-        .headers()
-        .map_err(|e| err(file, 1, "-", format!("bad header: {e}")))?
-        .iter()
-        .map(str::to_string)
-        .collect();
-    Ok((rdr, headers))
-}
-
-fn col(file: &Path, headers: &[String], name: &str) -> Result<usize, FileError> {
-    headers.iter().position(|h| h == name).ok_or_else(|| {
-        err(
-            file,
-            1,
-            name,
-            format!("missing column (header has: {})", headers.join(",")),
-        )
-    })
-}
-
-fn num(
-    file: &Path,
-    line: u64,
-    rec: &csv::StringRecord,
-    idx: usize,
-    name: &str,
-) -> Result<f64, FileError> {
-    let raw = rec.get(idx).unwrap_or("");
-    raw.parse::<f64>()
-        .ok()
-        .filter(|v| v.is_finite())
-        .ok_or_else(|| err(file, line, name, format!("not a finite number: {raw:?}")))
-}
 
 /// Reads a calibration session (header
 /// `t_s,mass_g,axis,position,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv`).
@@ -80,15 +34,7 @@ pub fn read_cal(file: &Path) -> Result<Vec<CalPoint>, FileError> {
     let mut out = Vec::new();
     let mut t_prev = f64::NEG_INFINITY;
     for rec in rdr.records() {
-        let rec = rec.map_err(|e| {
-            err(
-                file,
-                e.position().map_or(0, |p| p.line()),
-                "-",
-                e.to_string(),
-            )
-        })?;
-        let line = rec.position().map_or(0, |p| p.line());
+        let (line, rec) = next_record(file, rec)?;
         let t = num(file, line, &rec, ti, "t_s")?;
         if t < t_prev {
             return Err(err(
@@ -152,15 +98,7 @@ pub fn apply(cal: &Calibration, input: &Path, out: &Path) -> Result<usize, FileE
         .collect::<Result<_, _>>()?;
     let mut rows = Vec::new();
     for rec in rdr.records() {
-        let rec = rec.map_err(|e| {
-            err(
-                input,
-                e.position().map_or(0, |p| p.line()),
-                "-",
-                e.to_string(),
-            )
-        })?;
-        let line = rec.position().map_or(0, |p| p.line());
+        let (line, rec) = next_record(input, rec)?;
         let mut uv = [0.0; 4];
         for (k, &i) in bi.iter().enumerate() {
             uv[k] = num(input, line, &rec, i, BRIDGES[k])?;

@@ -20,7 +20,8 @@ pub struct FileError {
     pub message: String,
 }
 
-fn err(file: &Path, line: u64, column: &str, message: impl Into<String>) -> FileError {
+/// A [`FileError`] for `file`.
+pub(crate) fn err(file: &Path, line: u64, column: &str, message: impl Into<String>) -> FileError {
     FileError {
         file: file.to_path_buf(),
         line,
@@ -49,7 +50,10 @@ struct Table {
     records: Vec<(u64, csv::StringRecord)>,
 }
 
-fn read_table(file: &Path) -> Result<Table, FileError> {
+/// Opens a CSV file (fields trimmed) and reads its header.
+pub(crate) fn open_csv(
+    file: &Path,
+) -> Result<(csv::Reader<std::fs::File>, Vec<String>), FileError> {
     let mut rdr = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .from_path(file)
@@ -60,14 +64,38 @@ fn read_table(file: &Path) -> Result<Table, FileError> {
         .iter()
         .map(str::to_string)
         .collect();
+    Ok((rdr, headers))
+}
+
+/// The next record with its line number, or the error naming the line.
+pub(crate) fn next_record(
+    file: &Path,
+    r: Result<csv::StringRecord, csv::Error>,
+) -> Result<(u64, csv::StringRecord), FileError> {
+    let r = r.map_err(|e| {
+        let line = e.position().map_or(0, |p| p.line());
+        err(file, line, "-", format!("{e}"))
+    })?;
+    Ok((r.position().map_or(0, |p| p.line()), r))
+}
+
+/// The index of column `name`, or an error listing the header.
+pub(crate) fn column(file: &Path, headers: &[String], name: &str) -> Result<usize, FileError> {
+    headers.iter().position(|h| h == name).ok_or_else(|| {
+        err(
+            file,
+            1,
+            name,
+            format!("missing column (header has: {})", headers.join(",")),
+        )
+    })
+}
+
+fn read_table(file: &Path) -> Result<Table, FileError> {
+    let (mut rdr, headers) = open_csv(file)?;
     let mut records = Vec::new();
     for r in rdr.records() {
-        let r = r.map_err(|e| {
-            let line = e.position().map_or(0, |p| p.line());
-            err(file, line, "-", format!("{e}"))
-        })?;
-        let line = r.position().map_or(0, |p| p.line());
-        records.push((line, r));
+        records.push(next_record(file, r)?);
     }
     Ok(Table { headers, records })
 }
@@ -78,18 +106,12 @@ impl Table {
     }
 
     fn need(&self, file: &Path, name: &str) -> Result<usize, FileError> {
-        self.col(name).ok_or_else(|| {
-            err(
-                file,
-                1,
-                name,
-                format!("missing column (header has: {})", self.headers.join(",")),
-            )
-        })
+        column(file, &self.headers, name)
     }
 }
 
-fn number(
+/// Field `idx` of `rec` as a finite number.
+pub(crate) fn number(
     file: &Path,
     line: u64,
     rec: &csv::StringRecord,
