@@ -179,6 +179,12 @@ pub enum BladeError {
     Device(String),
 }
 
+impl BladeError {
+    fn unavailable() -> Self {
+        BladeError::Device("the device task is not running".into())
+    }
+}
+
 /// A request to the device task.
 pub enum Command {
     /// Start a recoat; the reply carries the run id as soon as it is stored.
@@ -230,17 +236,22 @@ pub struct DeviceHandle {
 }
 
 impl DeviceHandle {
+    /// Sends the command built around a reply channel and waits for the
+    /// reply; `None` if the device task has ended.
+    async fn request<T>(&self, command: impl FnOnce(oneshot::Sender<T>) -> Command) -> Option<T> {
+        let (reply, rx) = oneshot::channel();
+        self.tx.send(command(reply)).await.ok()?;
+        rx.await.ok()
+    }
+
     /// Starts a recoat.
     ///
     /// # Errors
     /// [`StartError`].
     pub async fn recoat(&self, params: RecoatParams) -> Result<u64, StartError> {
-        let (reply, rx) = oneshot::channel();
-        self.tx
-            .send(Command::Recoat { params, reply })
+        self.request(|reply| Command::Recoat { params, reply })
             .await
-            .map_err(|_| StartError::Unavailable)?;
-        rx.await.map_err(|_| StartError::Unavailable)?
+            .unwrap_or(Err(StartError::Unavailable))
     }
 
     /// Stops and waits until the machine is safe; returns the aborted run.
@@ -248,12 +259,9 @@ impl DeviceHandle {
     /// # Errors
     /// [`StartError::Unavailable`] if the task has ended.
     pub async fn stop(&self) -> Result<Option<u64>, StartError> {
-        let (reply, rx) = oneshot::channel();
-        self.tx
-            .send(Command::Stop { reply })
+        self.request(|reply| Command::Stop { reply })
             .await
-            .map_err(|_| StartError::Unavailable)?;
-        rx.await.map_err(|_| StartError::Unavailable)
+            .ok_or(StartError::Unavailable)
     }
 
     /// Clears a motion-controller alarm.
@@ -261,12 +269,9 @@ impl DeviceHandle {
     /// # Errors
     /// [`StartError`] if the controller refused or is unreachable.
     pub async fn clear_alarm(&self) -> Result<(), StartError> {
-        let (reply, rx) = oneshot::channel();
-        self.tx
-            .send(Command::ClearAlarm { reply })
+        self.request(|reply| Command::ClearAlarm { reply })
             .await
-            .map_err(|_| StartError::Unavailable)?;
-        rx.await.map_err(|_| StartError::Unavailable)?
+            .unwrap_or(Err(StartError::Unavailable))
     }
 
     /// Runs the positioner's identification sequence (axis at home).
@@ -274,13 +279,9 @@ impl DeviceHandle {
     /// # Errors
     /// [`BladeError`].
     pub async fn identify(&self) -> Result<IdentifyReport, BladeError> {
-        let (reply, rx) = oneshot::channel();
-        let unavailable = || BladeError::Device("the device task is not running".into());
-        self.tx
-            .send(Command::Identify { reply })
+        self.request(|reply| Command::Identify { reply })
             .await
-            .map_err(|_| unavailable())?;
-        rx.await.map_err(|_| unavailable())?
+            .unwrap_or_else(|| Err(BladeError::unavailable()))
     }
 
     /// Homes the axis with the blade raised.
@@ -288,12 +289,9 @@ impl DeviceHandle {
     /// # Errors
     /// [`StartError`].
     pub async fn home(&self) -> Result<(), StartError> {
-        let (reply, rx) = oneshot::channel();
-        self.tx
-            .send(Command::Home { reply })
+        self.request(|reply| Command::Home { reply })
             .await
-            .map_err(|_| StartError::Unavailable)?;
-        rx.await.map_err(|_| StartError::Unavailable)?
+            .unwrap_or(Err(StartError::Unavailable))
     }
 
     /// Moves the blade through the positioner.
@@ -301,17 +299,13 @@ impl DeviceHandle {
     /// # Errors
     /// [`BladeError`].
     pub async fn set_blade(&self, height_um: f64, tilt_um: f64) -> Result<BladeReport, BladeError> {
-        let (reply, rx) = oneshot::channel();
-        let unavailable = || BladeError::Device("the device task is not running".into());
-        self.tx
-            .send(Command::SetBlade {
-                height_um,
-                tilt_um,
-                reply,
-            })
-            .await
-            .map_err(|_| unavailable())?;
-        rx.await.map_err(|_| unavailable())?
+        self.request(|reply| Command::SetBlade {
+            height_um,
+            tilt_um,
+            reply,
+        })
+        .await
+        .unwrap_or_else(|| Err(BladeError::unavailable()))
     }
 
     /// Asks the task to go to the safe state and end.
