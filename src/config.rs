@@ -65,6 +65,8 @@ pub struct Config {
     pub positioner: PositionerConfig,
     /// The collision monitor.
     pub collision: CollisionConfig,
+    /// Trace recording and the live stream.
+    pub recording: RecordingConfig,
     /// TinyG serial line (hardware backend).
     pub tinyg: Option<TinygConfig>,
     /// DAQ channel names (hardware backend).
@@ -255,6 +257,33 @@ impl Default for CollisionConfig {
             max_fx_n: 1.0,
             max_fz_n: 1.0,
             max_rate_n_per_s: 500.0,
+        }
+    }
+}
+
+/// Trace recording and the consumers of the acquisition pipeline.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordingConfig {
+    /// Also record every undecimated bridge sample (`raw.bin` beside the
+    /// trace); about 0.8 MB/s at 50 kS/s.
+    pub raw: bool,
+    /// Longest time a recorded sample stays in memory before it reaches
+    /// the trace file, s.
+    pub flush_interval_s: f64,
+    /// Queue of the trace recorder, in blocks of samples.
+    pub recorder_queue_blocks: usize,
+    /// Queue of each live subscriber, in blocks of samples.
+    pub live_queue_blocks: usize,
+}
+
+impl Default for RecordingConfig {
+    fn default() -> Self {
+        Self {
+            raw: false,
+            flush_interval_s: 0.5,
+            recorder_queue_blocks: 256,
+            live_queue_blocks: 32,
         }
     }
 }
@@ -458,6 +487,24 @@ impl Config {
             c.max_rate_n_per_s > 0.0,
             "must be > 0 N/s",
         )?;
+        let rec = &self.recording;
+        check(
+            "recording.flush_interval_s",
+            rec.flush_interval_s,
+            rec.flush_interval_s > 0.0 && rec.flush_interval_s <= 1.0,
+            "must be in 0 < t <= 1 s",
+        )?;
+        for (key, v) in [
+            ("recording.recorder_queue_blocks", rec.recorder_queue_blocks),
+            ("recording.live_queue_blocks", rec.live_queue_blocks),
+        ] {
+            check(
+                key,
+                v as f64,
+                (1..=100_000).contains(&v),
+                "must be an integer in 1..=100000",
+            )?;
+        }
         match self.machine.backend {
             Backend::Sim => self.validate_sim()?,
             Backend::Hardware => {

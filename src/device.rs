@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use hal::Clock;
-use hal::bridge::{BridgeBlock, BridgeInput, BridgeSample, Decimator, Tare};
+use hal::bridge::{BridgeBlock, BridgeInput, Tare};
 use hal::piezo::{PiezoOutput, PiezoVolts};
 use hal::platform::Platform;
 use hal::stepper::{self, LinkState, MachineState, Stepper, StepperStatus};
@@ -19,12 +19,15 @@ use serde::Serialize;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
 
+use crate::acquisition::{
+    Batch, Conditioned, Conditioner, Fanout, LiveHub, Recorder, RecordingSpec, Sidecar,
+};
 use crate::blade::{Blade, BladeReport};
 use crate::config::Config;
 use crate::positioner::{SideVolts, Unreachable};
 use crate::recoat::RecoatParams;
 use crate::runs::{RunState, RunStore, now_rfc3339};
-use crate::trace::{SummaryAcc, TraceRow, TraceWriter};
+use crate::trace::{SummaryAcc, TraceRow};
 
 /// How often the axis is polled while waiting for it, device time.
 const POLL: Duration = Duration::from_millis(20);
@@ -233,6 +236,7 @@ pub enum Command {
 pub struct DeviceHandle {
     tx: mpsc::Sender<Command>,
     status: watch::Receiver<MachineStatus>,
+    live: Arc<LiveHub>,
 }
 
 impl DeviceHandle {
@@ -322,6 +326,18 @@ impl DeviceHandle {
     pub fn watch(&self) -> watch::Receiver<MachineStatus> {
         self.status.clone()
     }
+
+    /// Subscribes to the force samples of every pass from now on; a
+    /// subscriber that falls behind misses batches and is told how many
+    /// samples it missed.
+    pub fn subscribe(&self) -> mpsc::Receiver<Batch> {
+        self.live.subscribe()
+    }
+
+    /// The live-sample hub (subscriber count, losses).
+    pub fn live(&self) -> &LiveHub {
+        &self.live
+    }
 }
 
 /// Starts the device task.
@@ -362,10 +378,12 @@ where
             }
         }),
     );
+    let live = Arc::new(LiveHub::new(config.recording.live_queue_blocks));
     let task = Task {
         dev: devices,
         blade,
         force_model,
+        live: Arc::clone(&live),
         config,
         runs,
         rx,
@@ -377,6 +395,7 @@ where
         DeviceHandle {
             tx,
             status: status_rx,
+            live,
         },
         join,
     )
@@ -459,12 +478,42 @@ impl CollisionMonitor {
 struct RunCtx {
     id: u64,
     acc: SummaryAcc,
-    trace: Option<TraceWriter>,
+    fanout: Option<Fanout>,
+    recording: Option<crate::runs::RecordingStats>,
     lost_samples: u64,
     piezo_range: [f64; 2],
 }
 
 impl RunCtx {
+    /// Ends the recording, if one runs: every queued row reaches the disk.
+    async fn finish_recording(&mut self) -> Result<(), String> {
+        let Some(f) = self.fanout.take() else {
+            return Ok(());
+        };
+        let live_lost_samples = f.live_lost();
+        let rep = f
+            .recorder
+            .finish()
+            .await
+            .map_err(|e| format!("trace file: {e}"))?;
+        self.recording = Some(crate::runs::RecordingStats {
+            trace_rows: rep.rows,
+            raw_blocks: rep.raw_blocks,
+            recorder_lost_samples: rep.lost_rows,
+            recorder_lost_raw_blocks: rep.lost_raw_blocks,
+            live_lost_samples,
+        });
+        if rep.lost_rows > 0 || rep.lost_raw_blocks > 0 || live_lost_samples > 0 {
+            tracing::warn!(
+                run = self.id,
+                ?rep,
+                live_lost_samples,
+                "consumers missed samples"
+            );
+        }
+        Ok(())
+    }
+
     fn note_volts(&mut self, v: PiezoVolts) {
         for x in [v.left_v, v.right_v] {
             self.piezo_range[0] = self.piezo_range[0].min(x);
@@ -477,11 +526,41 @@ struct Task<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
     dev: Devices<S, P, B, L>,
     blade: Blade,
     force_model: Arc<crate::force::ForceModel>,
+    live: Arc<LiveHub>,
     config: Arc<Config>,
     runs: Arc<RunStore>,
     rx: mpsc::Receiver<Command>,
     status_tx: watch::Sender<MachineStatus>,
     status: MachineStatus,
+}
+
+/// Takes the samples of `pending` up to device time `up_to` (all if
+/// `None`), gives each its carriage position and adds it to the summary.
+fn position_rows(
+    pending: &mut VecDeque<Conditioned>,
+    prev: &StepperStatus,
+    cur: &StepperStatus,
+    t_rec0: f64,
+    up_to: Option<f64>,
+    acc: &mut SummaryAcc,
+) -> Vec<TraceRow> {
+    let mut rows = Vec::with_capacity(pending.len());
+    while let Some(s) = pending.front() {
+        if up_to.is_some_and(|t| s.t_s > t) {
+            break;
+        }
+        let s = pending.pop_front().expect("non-empty");
+        acc.add(s.fx_n, s.fz_n);
+        rows.push(TraceRow {
+            t_s: s.t_s - t_rec0,
+            x_mm: position_at(prev, cur, s.t_s),
+            fx_n: s.fx_n,
+            fz_n: s.fz_n,
+            uv: s.uv,
+            position: s.position,
+        });
+    }
+    rows
 }
 
 /// Linear interpolation of the carriage position at device time `t_s`
@@ -956,7 +1035,8 @@ where
         let mut ctx = RunCtx {
             id,
             acc: SummaryAcc::default(),
-            trace: None,
+            fanout: None,
+            recording: None,
             lost_samples: 0,
             piezo_range: [0.0, 0.0],
         };
@@ -965,14 +1045,13 @@ where
             self.make_safe().await;
         }
         ctx.note_volts(self.dev.piezo.last_written());
-        let mut trace_error = None;
-        if let Some(t) = ctx.trace.take() {
-            if let Err(e) = t.finish() {
-                trace_error = Some(format!("trace file: {e}"));
-            }
-        }
+        let trace_error = ctx.finish_recording().await.err();
+        let result = match (result, &trace_error) {
+            (Ok(()), Some(e)) => Err(Abort::Fault(e.clone())),
+            (r, _) => r,
+        };
         let (state, message, reply, shutdown) = match result {
-            Ok(()) => (RunState::Completed, trace_error, None, false),
+            Ok(()) => (RunState::Completed, None, None, false),
             Err(Abort::Stop(reply)) => (
                 RunState::Aborted,
                 Some("stopped by the operator".to_string()),
@@ -999,12 +1078,15 @@ where
             }
         };
         let summary = ctx.acc.summary();
-        let (lost, range) = (ctx.lost_samples, ctx.piezo_range);
+        let (lost, range, recording) = (ctx.lost_samples, ctx.piezo_range, ctx.recording);
         self.store(id, |r| {
             r.state = state;
             r.finished_at = Some(now_rfc3339());
             r.summary = Some(summary);
             r.lost_samples = lost;
+            if recording.is_some() {
+                r.recording = recording;
+            }
             r.piezo_range_v = Some(range);
             r.message = message;
         });
@@ -1110,8 +1192,6 @@ where
         });
 
         self.set_phase(Some(Phase::Pass));
-        let path = self.runs.trace_path(id);
-        ctx.trace = Some(TraceWriter::create(&path).map_err(fault("trace file"))?);
         let mut prev = self
             .dev
             .stepper
@@ -1119,58 +1199,74 @@ where
             .await
             .map_err(axis("stepper status"))?;
         let t_rec0 = prev.at.as_secs_f64();
+        let recording = &config.recording;
+        let spec = RecordingSpec {
+            trace: self.runs.trace_path(id),
+            sidecar: self.runs.run_dir(id).join("trace.json"),
+            raw: recording.raw.then(|| self.runs.run_dir(id).join("raw.bin")),
+            flush_interval: Duration::from_secs_f64(recording.flush_interval_s),
+            queue: recording.recorder_queue_blocks,
+        };
+        let sidecar = Sidecar {
+            columns: crate::trace::HEADER.split(',').map(String::from).collect(),
+            run_id: id,
+            calibration_id: self.force_model.id(),
+            positioner_model_id: self.blade.model().id.clone(),
+            sample_rate_hz: self.dev.bridges.sample_rate().hz(),
+            decimation: config.bridges.decimation,
+            tare_uv: tare.offsets_uv,
+            t0_device_s: t_rec0,
+            raw_file: spec.raw.as_ref().map(|_| "raw.bin".to_string()),
+        };
+        let recorder = Recorder::start(spec, &sidecar).map_err(fault("trace file"))?;
+        ctx.fanout = Some(Fanout::new(recorder, Arc::clone(&self.live)));
         self.dev
             .stepper
             .move_to(params.travel_mm, params.velocity_mm_s)
             .await
             .map_err(axis("pass move"))?;
-        let force_model = Arc::clone(&self.force_model);
-        let forces = move |uv: &[f64; 4]| force_model.forces(uv);
+        let mut conditioner = Conditioner::new(
+            config.bridges.decimation,
+            tare,
+            Arc::clone(&self.force_model),
+        );
         let mut monitor = CollisionMonitor::new(&config.collision);
-        let mut decimator = Decimator::new(config.bridges.decimation);
-        let mut samples: Vec<BridgeSample> = Vec::new();
+        let mut fresh: Vec<Conditioned> = Vec::new();
         // Samples wait here until an axis report at or after their time
         // exists, so x is interpolated between reports, never extrapolated.
-        let mut pending: VecDeque<BridgeSample> = VecDeque::new();
+        let mut pending: VecDeque<Conditioned> = VecDeque::new();
         let mut arrived_at = None;
         loop {
             let block = self.read_block(ctx).await?;
-            decimator.push(&block, &mut samples);
+            let fanout = ctx.fanout.as_mut().expect("recording during the pass");
+            fanout.recorder.raw(&block);
+            fresh.clear();
+            conditioner.push(&block, &mut fresh);
+            fresh.retain(|s| s.t_s >= t_rec0);
             // The collision monitor looks at every sample as soon as it is
-            // decimated, before it waits for its position.
-            let mut hit = None;
-            for smp in samples.iter().filter(|s| s.t_s >= t_rec0) {
-                let (fx, fz) = forces(&tare.apply(smp.uv));
-                if let Some(why) = monitor.check(smp.t_s, fx, fz) {
-                    hit = Some(why);
-                    break;
-                }
-            }
+            // conditioned, before it waits for its position.
+            let hit = fresh
+                .iter()
+                .find_map(|s| monitor.check(s.t_s, s.fx_n, s.fz_n));
+            pending.extend(fresh.drain(..));
             if let Some(why) = hit {
                 // Feedhold first (fastest), then the blade up; make_safe
                 // repeats both and waits for the axis to stop.
                 let _ = self.dev.stepper.feedhold().await;
                 let _ = self.raise_blade().await;
                 tracing::warn!(run = id, "collision: {why}");
-                pending.extend(samples.drain(..).filter(|s| s.t_s >= t_rec0));
                 let cur = self.dev.stepper.status().await.unwrap_or(prev);
-                let trace = ctx.trace.as_mut().expect("trace open during the pass");
-                for s in pending.drain(..) {
-                    let uv = tare.apply(s.uv);
-                    let (fx_n, fz_n) = forces(&uv);
-                    ctx.acc.add(fx_n, fz_n);
-                    let _ = trace.write(&TraceRow {
-                        t_s: s.t_s - t_rec0,
-                        x_mm: position_at(&prev, &cur, s.t_s),
-                        fx_n,
-                        fz_n,
-                        uv,
-                    });
+                let rows = position_rows(&mut pending, &prev, &cur, t_rec0, None, &mut ctx.acc);
+                if let Some(f) = ctx.fanout.as_mut() {
+                    f.send(rows);
                 }
-                let _ = trace.flush();
                 return Err(Abort::Collision(why));
             }
-            pending.extend(samples.drain(..).filter(|s| s.t_s >= t_rec0));
+            if fanout.recorder.failed() {
+                return Err(Abort::Fault(
+                    "trace file: the recorder stopped (see the run's message)".into(),
+                ));
+            }
             let cur = self.poll_axis().await?;
             let stopped = cur.state.is_idle();
             if stopped && (cur.position_mm - params.travel_mm).abs() > ARRIVED_MM {
@@ -1180,26 +1276,12 @@ where
                 )));
             }
             let done = stopped && block.t0_s >= *arrived_at.get_or_insert(cur.at.as_secs_f64());
-            let trace = ctx.trace.as_mut().expect("trace open during the pass");
-            while let Some(s) = pending.front() {
-                if s.t_s > cur.at.as_secs_f64() && !done {
-                    break;
-                }
-                let s = pending.pop_front().expect("non-empty");
-                let uv = tare.apply(s.uv);
-                let (fx_n, fz_n) = forces(&uv);
-                ctx.acc.add(fx_n, fz_n);
-                trace
-                    .write(&TraceRow {
-                        t_s: s.t_s - t_rec0,
-                        x_mm: position_at(&prev, &cur, s.t_s),
-                        fx_n,
-                        fz_n,
-                        uv,
-                    })
-                    .map_err(fault("trace file"))?;
-            }
-            trace.flush().map_err(fault("trace file"))?;
+            let up_to = (!done).then_some(cur.at.as_secs_f64());
+            let rows = position_rows(&mut pending, &prev, &cur, t_rec0, up_to, &mut ctx.acc);
+            ctx.fanout
+                .as_mut()
+                .expect("recording during the pass")
+                .send(rows);
             if cur.at > prev.at {
                 prev = cur;
             }
@@ -1214,9 +1296,7 @@ where
             .stop()
             .await
             .map_err(fault("bridge input"))?;
-        if let Some(t) = ctx.trace.take() {
-            t.finish().map_err(fault("trace file"))?;
-        }
+        ctx.finish_recording().await.map_err(Abort::Fault)?;
         let summary = ctx.acc.summary();
         self.store(id, |r| {
             r.timings.pass_s = Some(pass_s);
@@ -1343,6 +1423,114 @@ mod tests {
         let trace = std::fs::read_to_string(runs.trace_path(id)).unwrap();
         assert!(trace.lines().count() > 100, "trace kept");
         assert_eq!(handle.status().state, DaemonState::Stopped);
+    }
+}
+
+#[cfg(test)]
+mod pipeline_tests {
+    use super::*;
+    use sim_hal::SimMachine;
+
+    /// A full pass with one live subscriber that reads everything, one that
+    /// reads nothing, and raw recording on.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn consumers_get_every_sample_or_a_count_of_what_they_missed() {
+        let mut config = Config::default();
+        config.sim.time_scale = 5.0;
+        config.recording.raw = true;
+        // 64 batches: 1.3 device-seconds, enough for a reader that keeps up
+        // to ride out a scheduling burst, a third of this pass.
+        config.recording.live_queue_blocks = 64;
+        let m = SimMachine::new(config.machine_spec(), config.sim.clone());
+        let dir = tempfile::tempdir().unwrap();
+        let runs = Arc::new(RunStore::open(dir.path()).unwrap());
+        let blade = Blade::load(&config, dir.path()).unwrap();
+        let devices = Devices {
+            stepper: m.stepper(),
+            piezo: m.piezo(),
+            bridges: m.bridges(),
+            platform: m.platform(),
+            gauge: None,
+            clock: m.clock(),
+        };
+        let decimation = config.bridges.decimation;
+        let (handle, _join) = spawn(devices, Arc::new(config), Arc::clone(&runs), blade);
+        let mut reader = handle.subscribe();
+        let _stalled = handle.subscribe();
+        let (stop_tx, mut stop_rx) = oneshot::channel::<()>();
+        let collect = tokio::spawn(async move {
+            let mut rows = Vec::new();
+            let mut take = |b: Batch| {
+                assert_eq!(b.lost_before, 0, "a subscriber that keeps up loses nothing");
+                rows.extend(b.rows.iter().copied());
+            };
+            loop {
+                tokio::select! {
+                    b = reader.recv() => take(b.expect("hub alive")),
+                    _ = &mut stop_rx => break,
+                }
+            }
+            while let Ok(b) = reader.try_recv() {
+                take(b);
+            }
+            rows
+        });
+        let id = handle
+            .recoat(RecoatParams {
+                velocity_mm_s: 80.0,
+                layer_um: 50.0,
+                travel_mm: 310.0,
+                blade_height_um: 30.0,
+            })
+            .await
+            .unwrap();
+        let rec = loop {
+            let rec = runs.get(id).unwrap();
+            if !matches!(rec.state, RunState::Queued | RunState::Running) {
+                break rec;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        };
+        assert_eq!(rec.state, RunState::Completed, "{rec:?}");
+        let stats = rec.recording.unwrap();
+        let csv = std::fs::read_to_string(runs.trace_path(id)).unwrap();
+        let trace_rows = csv.lines().count() as u64 - 1;
+        assert_eq!(stats.trace_rows, trace_rows);
+        assert_eq!(stats.recorder_lost_samples, 0);
+        // The stalled subscriber holds 64 batches; the rest of the pass
+        // (about 4 s, 200 batches) was dropped for it alone, and counted.
+        assert!(stats.live_lost_samples > trace_rows / 2, "{stats:?}");
+        assert!(stats.live_lost_samples < trace_rows, "{stats:?}");
+        stop_tx.send(()).unwrap();
+        let rows = collect.await.unwrap();
+        assert_eq!(rows.len() as u64, trace_rows);
+
+        // The raw file holds every sample of the pass: averaging it the way
+        // the pipeline does and subtracting the tare gives the trace.
+        let raw = crate::acquisition::read_raw(&runs.run_dir(id).join("raw.bin")).unwrap();
+        assert_eq!(stats.raw_blocks, raw.len() as u64);
+        let samples: Vec<[f32; 4]> = raw.iter().flat_map(|b| b.4.iter().copied()).collect();
+        assert!(samples.len() as u64 >= trace_rows * decimation as u64);
+        let tare = rec.tare_uv.unwrap();
+        let t0 = raw[0].1;
+        let side: crate::acquisition::Sidecar = serde_json::from_str(
+            &std::fs::read_to_string(runs.run_dir(id).join("trace.json")).unwrap(),
+        )
+        .unwrap();
+        // Groups of the pass start at the first raw block; the trace starts
+        // with the first group centred at or after the recording start.
+        let half = 0.5 * (decimation as f64 - 1.0);
+        let skip = (((side.t0_device_s - t0) / raw[0].2 - half) / decimation as f64)
+            .ceil()
+            .max(0.0) as usize;
+        let group = &samples[skip * decimation..(skip + 1) * decimation];
+        let mean0: f64 = group.iter().map(|s| f64::from(s[0])).sum::<f64>() / decimation as f64;
+        assert!(
+            (mean0 - tare[0] - rows[0].uv[0]).abs() < 1e-3,
+            "{mean0} - {} vs {}",
+            tare[0],
+            rows[0].uv[0]
+        );
     }
 }
 

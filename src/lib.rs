@@ -2,6 +2,7 @@
 //! machine, run records and traces, and the REST API.
 #![warn(missing_docs)]
 
+pub mod acquisition;
 pub mod api;
 pub mod blade;
 pub mod config;

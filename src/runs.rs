@@ -92,10 +92,29 @@ pub struct RunRecord {
     /// The positioner model used.
     #[serde(default)]
     pub positioner_model_id: Option<String>,
+    /// What the recording consumers received and missed.
+    #[serde(default)]
+    pub recording: Option<RecordingStats>,
     /// The trace file, relative to the data directory.
     pub trace_file: String,
     /// Why the run ended if not `completed`.
     pub message: Option<String>,
+}
+
+/// What the consumers of a pass's samples received and missed.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct RecordingStats {
+    /// Rows written to the trace.
+    pub trace_rows: u64,
+    /// Blocks written to the raw recording.
+    pub raw_blocks: u64,
+    /// Decimated samples the recorder missed (its queue was full).
+    pub recorder_lost_samples: u64,
+    /// Raw blocks the recorder missed.
+    pub recorder_lost_raw_blocks: u64,
+    /// Decimated samples dropped for slow live subscribers, summed over
+    /// subscribers.
+    pub live_lost_samples: u64,
 }
 
 /// Failure to store a run.
@@ -175,7 +194,8 @@ impl RunStore {
         &self.data_dir
     }
 
-    fn run_dir(&self, id: u64) -> PathBuf {
+    /// The directory of a run's files.
+    pub fn run_dir(&self, id: u64) -> PathBuf {
         self.data_dir.join("runs").join(id.to_string())
     }
 
@@ -207,6 +227,7 @@ impl RunStore {
             lost_samples: 0,
             calibration_id: None,
             positioner_model_id: None,
+            recording: None,
             trace_file: format!("runs/{id}/trace.csv"),
             message: None,
         };

@@ -1,14 +1,14 @@
 //! Force-trace files: one CSV row per decimated bridge sample.
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::path::Path;
 
 use serde::Serialize;
 
 /// The header of every trace file.
 pub const HEADER: &str =
-    "t_s,x_mm,fx_n,fz_n,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv";
+    "t_s,x_mm,fx_n,fz_n,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv,position";
 
 /// One row of a trace.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -23,11 +23,21 @@ pub struct TraceRow {
     pub fz_n: f64,
     /// Tared bridge readings, µV, in bridge order.
     pub uv: [f64; 4],
+    /// Load position along the blade (−1 left flexure … +1 right), when
+    /// the calibration can place the load; an empty cell otherwise.
+    pub position: Option<f64>,
 }
 
+/// Bytes buffered before rows are written without waiting for a flush.
+const BUFFER_BYTES: usize = 64 * 1024;
+
 /// Writes a trace file row by row; rows reach the disk at every `flush`.
+///
+/// The file only ever receives whole rows, so a trace cut short by a crash
+/// or a kill ends at a row boundary and reads back cleanly.
 pub struct TraceWriter {
-    out: BufWriter<File>,
+    out: File,
+    buf: Vec<u8>,
     rows: u64,
 }
 
@@ -37,11 +47,13 @@ impl TraceWriter {
     /// # Errors
     /// I/O errors, including an existing file.
     pub fn create(path: &Path) -> std::io::Result<Self> {
-        let file = File::options().write(true).create_new(true).open(path)?;
-        let mut out = BufWriter::new(file);
-        writeln!(out, "{HEADER}")?;
-        out.flush()?;
-        Ok(Self { out, rows: 0 })
+        let mut out = File::options().write(true).create_new(true).open(path)?;
+        out.write_all(format!("{HEADER}\n").as_bytes())?;
+        Ok(Self {
+            out,
+            buf: Vec::with_capacity(BUFFER_BYTES + 256),
+            rows: 0,
+        })
     }
 
     /// Appends one row.
@@ -50,11 +62,19 @@ impl TraceWriter {
     /// I/O errors.
     pub fn write(&mut self, r: &TraceRow) -> std::io::Result<()> {
         self.rows += 1;
-        writeln!(
-            self.out,
-            "{:.6},{:.4},{:.6},{:.6},{:.4},{:.4},{:.4},{:.4}",
+        write!(
+            self.buf,
+            "{:.6},{:.4},{:.6},{:.6},{:.4},{:.4},{:.4},{:.4},",
             r.t_s, r.x_mm, r.fx_n, r.fz_n, r.uv[0], r.uv[1], r.uv[2], r.uv[3]
-        )
+        )?;
+        match r.position {
+            Some(p) => writeln!(self.buf, "{p:.4}")?,
+            None => writeln!(self.buf)?,
+        }
+        if self.buf.len() >= BUFFER_BYTES {
+            self.flush()?;
+        }
+        Ok(())
     }
 
     /// Pushes buffered rows to the file.
@@ -62,7 +82,11 @@ impl TraceWriter {
     /// # Errors
     /// I/O errors.
     pub fn flush(&mut self) -> std::io::Result<()> {
-        self.out.flush()
+        if !self.buf.is_empty() {
+            self.out.write_all(&self.buf)?;
+            self.buf.clear();
+        }
+        Ok(())
     }
 
     /// Rows written so far.
@@ -75,8 +99,8 @@ impl TraceWriter {
     /// # Errors
     /// I/O errors.
     pub fn finish(mut self) -> std::io::Result<u64> {
-        self.out.flush()?;
-        self.out.get_ref().sync_all()?;
+        self.flush()?;
+        self.out.sync_all()?;
         Ok(self.rows)
     }
 }
@@ -170,12 +194,14 @@ mod tests {
             fx_n: 0.1,
             fz_n: 0.2,
             uv: [1.0, 2.0, 3.0, 4.0],
+            position: Some(-0.25),
         })
         .unwrap();
         assert_eq!(w.finish().unwrap(), 1);
         let text = std::fs::read_to_string(&p).unwrap();
         assert!(text.starts_with(HEADER));
         assert_eq!(text.lines().count(), 2);
+        assert!(text.lines().nth(1).unwrap().ends_with(",-0.2500"), "{text}");
         assert!(TraceWriter::create(&p).is_err());
     }
 }

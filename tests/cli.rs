@@ -90,7 +90,7 @@ fn shipped_configs_check_and_the_hardware_backend_is_refused_clearly() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("backend \"hardware\""));
 }
 
-fn start_slow_recoat(d: &Daemon) -> u64 {
+fn start_slow_recoat(d: &Daemon, past_mm: f64) -> u64 {
     let r = d.post_json(
         "/api/v1/recoats",
         &json!({"velocity_mm_s": 10, "layer_um": 50}),
@@ -98,7 +98,7 @@ fn start_slow_recoat(d: &Daemon) -> u64 {
     assert_eq!(r.status(), 202);
     let id = r.json::<Value>().unwrap()["id"].as_u64().unwrap();
     d.wait_status(Duration::from_secs(20), |s| {
-        s["phase"] == "pass" && s["stepper"]["position_mm"].as_f64().unwrap() > 20.0
+        s["phase"] == "pass" && s["stepper"]["position_mm"].as_f64().unwrap() > past_mm
     });
     id
 }
@@ -107,7 +107,7 @@ fn start_slow_recoat(d: &Daemon) -> u64 {
 fn sigterm_during_a_pass_aborts_the_run_keeps_the_trace_and_exits_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let mut d = Daemon::start(dir.path(), 5.0);
-    let id = start_slow_recoat(&d);
+    let id = start_slow_recoat(&d, 20.0);
     d.signal("TERM");
     let status = d.wait_exit(Duration::from_secs(15));
     assert!(status.success(), "{status:?}");
@@ -133,7 +133,10 @@ fn sigterm_during_a_pass_aborts_the_run_keeps_the_trace_and_exits_cleanly() {
 fn a_run_cut_short_by_a_crash_is_interrupted_after_restart() {
     let dir = tempfile::tempdir().unwrap();
     let mut d = Daemon::start(dir.path(), 5.0);
-    let id = start_slow_recoat(&d);
+    // At 10 mm/s, x > 40 mm is more than 3.8 device-seconds into the pass;
+    // rows wait at most `recording.flush_interval_s` = 0.5 wall-seconds
+    // (2.5 device-seconds at 5×) before they reach the file.
+    let id = start_slow_recoat(&d, 40.0);
     d.signal("KILL");
     d.wait_exit(Duration::from_secs(5));
     let d = Daemon::start(dir.path(), 5.0);
@@ -143,7 +146,26 @@ fn a_run_cut_short_by_a_crash_is_interrupted_after_restart() {
         .get(&format!("/api/v1/recoats/{id}/trace"))
         .text()
         .unwrap();
-    assert!(csv.lines().count() > 10, "the partial trace is kept");
+    // Every row that reached the file is whole and in order.
+    let trace = common::Trace::parse(&csv);
+    assert!(
+        trace.rows.len() >= 1000,
+        "rows up to the last flush are kept: {}",
+        trace.rows.len()
+    );
+    assert!(
+        trace
+            .rows
+            .windows(2)
+            .all(|w| w[1][0] > w[0][0] && w[1][1] >= w[0][1])
+    );
+    // The sidecar names the calibration the run record names.
+    let side: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join(format!("runs/{id}/trace.json"))).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(side["calibration_id"], rec["calibration_id"]);
+    assert_eq!(side["columns"].as_array().unwrap().len(), 9);
     // The next run gets a fresh id.
     let r = d.post_json(
         "/api/v1/recoats",

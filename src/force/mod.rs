@@ -474,6 +474,22 @@ impl ForceModel {
         }
     }
 
+    /// (Fx against the travel, Fz pushing the blade up, N; load position)
+    /// from tared signals. The combined transfer functions cannot place a
+    /// load: their position is always `None`.
+    pub fn load(&self, uv: &[f64; 4]) -> (f64, f64, Option<f64>) {
+        match self {
+            ForceModel::Combined { .. } => {
+                let (fx, fz) = self.forces(uv);
+                (fx, fz, None)
+            }
+            ForceModel::Matrix(c) => {
+                let l = c.apply(*uv);
+                (l.fx_n, -l.fz_n, l.position)
+            }
+        }
+    }
+
     /// (Fx against the travel, Fz pushing the blade up), N, from tared
     /// signals.
     pub fn forces(&self, uv: &[f64; 4]) -> (f64, f64) {

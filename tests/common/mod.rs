@@ -158,7 +158,10 @@ impl Drop for Daemon {
 
 /// A parsed trace.
 pub struct Trace {
+    /// t_s, x_mm, fx_n, fz_n and the four bridges.
     pub rows: Vec<[f64; 8]>,
+    /// The position column (empty cells are `None`).
+    pub positions: Vec<Option<f64>>,
 }
 
 impl Trace {
@@ -166,14 +169,19 @@ impl Trace {
         let mut lines = csv.lines();
         assert_eq!(
             lines.next(),
-            Some("t_s,x_mm,fx_n,fz_n,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv")
+            Some(
+                "t_s,x_mm,fx_n,fz_n,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv,position"
+            )
         );
-        let rows = lines
-            .map(|l| {
-                let v: Vec<f64> = l.split(',').map(|c| c.parse().unwrap()).collect();
-                v.try_into().unwrap()
-            })
-            .collect();
-        Self { rows }
+        let mut rows = Vec::new();
+        let mut positions = Vec::new();
+        for l in lines {
+            let cells: Vec<&str> = l.split(',').collect();
+            assert_eq!(cells.len(), 9, "{l}");
+            let v: Vec<f64> = cells[..8].iter().map(|c| c.parse().unwrap()).collect();
+            rows.push(v.try_into().unwrap());
+            positions.push((!cells[8].is_empty()).then(|| cells[8].parse().unwrap()));
+        }
+        Self { rows, positions }
     }
 }

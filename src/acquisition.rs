@@ -1,0 +1,609 @@
+//! The force acquisition pipeline of a pass.
+//!
+//! ```text
+//! BridgeInput blocks ─► Conditioner ─► collision monitor (inline, every sample)
+//!   (50 kS/s)          decimate        │
+//!                      tare            ▼ position from the axis reports
+//!                      calibrate     Fanout ─► recorder thread (trace.csv, raw.bin)
+//!                                          └─► live subscribers
+//! ```
+//!
+//! Block averaging runs first: the tare (an offset) and the force matrix are
+//! linear, so averaging before or after them gives the same forces, and the
+//! load position — the one non-linear step — is then solved once per
+//! recorded sample from averaged, less noisy signals.
+//!
+//! Every consumer behind the [`Fanout`] has a bounded queue. Delivery never
+//! waits: a batch that does not fit is dropped for that consumer, counted,
+//! and the consumer's next batch says how many samples it missed
+//! ([`Batch::lost_before`]). Memory is therefore bounded by the queue sizes,
+//! whatever the length of the run.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, mpsc as std_mpsc};
+use std::time::{Duration, Instant};
+
+use hal::bridge::{BRIDGES, BridgeBlock, BridgeSample, Decimator, Tare};
+use serde::Serialize;
+use tokio::sync::mpsc;
+
+use crate::force::ForceModel;
+use crate::trace::{TraceRow, TraceWriter};
+
+/// A conditioned sample: tared signals, forces and load position, before its
+/// carriage position is known.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Conditioned {
+    /// Device time, s.
+    pub t_s: f64,
+    /// Tared bridge signals, µV.
+    pub uv: [f64; BRIDGES],
+    /// Shear force, N.
+    pub fx_n: f64,
+    /// Normal force, N, positive pushing the blade up.
+    pub fz_n: f64,
+    /// Load position along the blade, −1 … +1, if it can be placed.
+    pub position: Option<f64>,
+}
+
+/// Decimation, tare and calibration of raw bridge blocks.
+pub struct Conditioner {
+    decimator: Decimator,
+    tare: Tare,
+    model: Arc<ForceModel>,
+    scratch: Vec<BridgeSample>,
+}
+
+impl Conditioner {
+    /// A conditioner averaging `decimation` samples per output.
+    pub fn new(decimation: usize, tare: Tare, model: Arc<ForceModel>) -> Self {
+        Self {
+            decimator: Decimator::new(decimation),
+            tare,
+            model,
+            scratch: Vec::new(),
+        }
+    }
+
+    /// Feeds one block; appends every completed sample to `out`.
+    pub fn push(&mut self, block: &BridgeBlock, out: &mut Vec<Conditioned>) {
+        self.scratch.clear();
+        self.decimator.push(block, &mut self.scratch);
+        out.extend(self.scratch.iter().map(|s| {
+            let uv = self.tare.apply(s.uv);
+            let (fx_n, fz_n, position) = self.model.load(&uv);
+            Conditioned {
+                t_s: s.t_s,
+                uv,
+                fx_n,
+                fz_n,
+                position,
+            }
+        }));
+    }
+}
+
+/// Trace rows delivered to one consumer.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Samples this consumer missed since its previous batch.
+    pub lost_before: u64,
+    /// The rows, in time order.
+    pub rows: Arc<[TraceRow]>,
+}
+
+/// Why a batch was not delivered.
+enum Refused {
+    Full,
+    Closed,
+}
+
+/// The sending side of one consumer's queue.
+trait Sink: Send {
+    fn offer(&self, batch: Batch) -> Result<(), Refused>;
+}
+
+impl Sink for mpsc::Sender<Batch> {
+    fn offer(&self, batch: Batch) -> Result<(), Refused> {
+        self.try_send(batch).map_err(|e| match e {
+            mpsc::error::TrySendError::Full(_) => Refused::Full,
+            mpsc::error::TrySendError::Closed(_) => Refused::Closed,
+        })
+    }
+}
+
+impl Sink for std_mpsc::SyncSender<RecorderMsg> {
+    fn offer(&self, batch: Batch) -> Result<(), Refused> {
+        self.try_send(RecorderMsg::Rows(batch))
+            .map_err(|e| match e {
+                std_mpsc::TrySendError::Full(_) => Refused::Full,
+                std_mpsc::TrySendError::Disconnected(_) => Refused::Closed,
+            })
+    }
+}
+
+/// One consumer with its loss count.
+struct Outlet<T: Sink> {
+    sink: T,
+    pending_lost: u64,
+    lost: u64,
+    closed: bool,
+}
+
+impl<T: Sink> Outlet<T> {
+    fn new(sink: T) -> Self {
+        Self {
+            sink,
+            pending_lost: 0,
+            lost: 0,
+            closed: false,
+        }
+    }
+
+    fn offer(&mut self, rows: &Arc<[TraceRow]>) {
+        if self.closed {
+            return;
+        }
+        let batch = Batch {
+            lost_before: self.pending_lost,
+            rows: Arc::clone(rows),
+        };
+        match self.sink.offer(batch) {
+            Ok(()) => self.pending_lost = 0,
+            Err(Refused::Full) => {
+                self.pending_lost += rows.len() as u64;
+                self.lost += rows.len() as u64;
+            }
+            Err(Refused::Closed) => self.closed = true,
+        }
+    }
+}
+
+/// Live subscribers to the samples of the current pass.
+///
+/// Shared between the device task (which delivers) and the API (which
+/// subscribes); subscribing never involves the device task.
+pub struct LiveHub {
+    capacity: usize,
+    outlets: Mutex<Vec<Outlet<mpsc::Sender<Batch>>>>,
+    lost: Mutex<u64>,
+}
+
+impl LiveHub {
+    /// A hub whose subscribers each queue up to `capacity` batches.
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            capacity: capacity.max(1),
+            outlets: Mutex::new(Vec::new()),
+            lost: Mutex::new(0),
+        }
+    }
+
+    /// A new subscriber; it receives every batch from now on that fits in
+    /// its queue.
+    pub fn subscribe(&self) -> mpsc::Receiver<Batch> {
+        let (tx, rx) = mpsc::channel(self.capacity);
+        self.outlets
+            .lock()
+            .expect("live hub lock")
+            .push(Outlet::new(tx));
+        rx
+    }
+
+    /// Current number of subscribers.
+    pub fn subscribers(&self) -> usize {
+        let mut outlets = self.outlets.lock().expect("live hub lock");
+        outlets.retain(|o| !o.closed && !o.sink.is_closed());
+        outlets.len()
+    }
+
+    fn deliver(&self, rows: &Arc<[TraceRow]>) {
+        let mut outlets = self.outlets.lock().expect("live hub lock");
+        for o in outlets.iter_mut() {
+            let before = o.lost;
+            o.offer(rows);
+            *self.lost.lock().expect("live hub lock") += o.lost - before;
+        }
+        outlets.retain(|o| !o.closed);
+    }
+
+    /// Samples dropped for slow subscribers since the hub was made.
+    pub fn lost(&self) -> u64 {
+        *self.lost.lock().expect("live hub lock")
+    }
+}
+
+/// Where and how a pass is recorded.
+#[derive(Debug, Clone)]
+pub struct RecordingSpec {
+    /// The trace CSV (created; must not exist).
+    pub trace: PathBuf,
+    /// The sidecar JSON describing the trace.
+    pub sidecar: PathBuf,
+    /// The raw recording, if enabled.
+    pub raw: Option<PathBuf>,
+    /// Longest time rows stay in memory before reaching the file.
+    pub flush_interval: Duration,
+    /// Queue length of the recorder, in messages.
+    pub queue: usize,
+}
+
+/// Describes a trace file: written beside it when recording starts.
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
+pub struct Sidecar {
+    /// Columns of the CSV, in order.
+    pub columns: Vec<String>,
+    /// The run.
+    pub run_id: u64,
+    /// The force calibration that produced `fx_n`, `fz_n` and `position`.
+    pub calibration_id: String,
+    /// The blade positioner model of the pass.
+    pub positioner_model_id: String,
+    /// Bridge sample rate, S/s.
+    pub sample_rate_hz: f64,
+    /// Samples averaged per row.
+    pub decimation: usize,
+    /// Offsets subtracted from the bridge columns, µV.
+    pub tare_uv: [f64; BRIDGES],
+    /// Device time of `t_s = 0`, s.
+    pub t0_device_s: f64,
+    /// The raw recording beside the trace, if any.
+    pub raw_file: Option<String>,
+}
+
+/// Messages to the recorder thread.
+pub enum RecorderMsg {
+    /// Decimated rows for the trace.
+    Rows(Batch),
+    /// An undecimated block for the raw file.
+    Raw(Arc<BridgeBlock>),
+}
+
+/// What a finished recording wrote.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, serde::Deserialize)]
+pub struct RecordingReport {
+    /// Rows in the trace.
+    pub rows: u64,
+    /// Blocks in the raw file.
+    pub raw_blocks: u64,
+    /// Rows the recorder missed because its queue was full.
+    pub lost_rows: u64,
+    /// Raw blocks missed because the queue was full.
+    pub lost_raw_blocks: u64,
+}
+
+/// Magic bytes at the start of a raw recording.
+pub const RAW_MAGIC: &[u8; 8] = b"RCRAW001";
+
+/// Writes the raw file format: after [`RAW_MAGIC`], per block: `seq` u64,
+/// `t0_s` f64 (device time), `dt_s` f64, `lost_samples` u64, `n` u32, then
+/// `n` × 4 f32 µV (untared, bridge order); all little-endian.
+fn write_raw_block(out: &mut impl Write, b: &BridgeBlock) -> std::io::Result<()> {
+    out.write_all(&b.seq.to_le_bytes())?;
+    out.write_all(&b.t0_s.to_le_bytes())?;
+    out.write_all(&b.dt_s.to_le_bytes())?;
+    out.write_all(&b.lost_samples.to_le_bytes())?;
+    let n = u32::try_from(b.samples_uv.len()).unwrap_or(u32::MAX);
+    out.write_all(&n.to_le_bytes())?;
+    for s in b.samples_uv.iter().take(n as usize) {
+        for v in s {
+            out.write_all(&(*v as f32).to_le_bytes())?;
+        }
+    }
+    Ok(())
+}
+
+/// Reads a raw recording back: `(seq, t0_s, dt_s, lost_samples, samples)`
+/// per block.
+///
+/// # Errors
+/// I/O errors; a bad magic or a truncated block (a recording cut short by a
+/// crash ends at its last complete block, which is returned).
+#[allow(clippy::type_complexity)]
+pub fn read_raw(path: &Path) -> std::io::Result<Vec<(u64, f64, f64, u64, Vec<[f32; BRIDGES]>)>> {
+    let data = std::fs::read(path)?;
+    if data.len() < 8 || &data[..8] != RAW_MAGIC {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("{}: not a raw bridge recording", path.display()),
+        ));
+    }
+    let mut at = 8;
+    let mut out = Vec::new();
+    let take = |at: &mut usize, n: usize| -> Option<&[u8]> {
+        let s = data.get(*at..*at + n)?;
+        *at += n;
+        Some(s)
+    };
+    loop {
+        let start = at;
+        let Some(head) = take(&mut at, 36) else { break };
+        let u64_at = |i: usize| u64::from_le_bytes(head[i..i + 8].try_into().expect("8 bytes"));
+        let (seq, t0, dt, lost) = (
+            u64_at(0),
+            f64::from_bits(u64_at(8)),
+            f64::from_bits(u64_at(16)),
+            u64_at(24),
+        );
+        let n = u32::from_le_bytes(head[32..36].try_into().expect("4 bytes")) as usize;
+        let Some(body) = take(&mut at, n * 16) else {
+            at = start;
+            break;
+        };
+        let samples = body
+            .chunks_exact(16)
+            .map(|c| {
+                std::array::from_fn(|k| {
+                    f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().expect("4 bytes"))
+                })
+            })
+            .collect();
+        out.push((seq, t0, dt, lost, samples));
+    }
+    let _ = at;
+    Ok(out)
+}
+
+/// Writes `value` as JSON to `path` atomically (temporary file + rename).
+///
+/// # Errors
+/// I/O errors.
+pub fn write_json_atomic(path: &Path, value: &impl Serialize) -> std::io::Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_vec_pretty(value).map_err(std::io::Error::other)?;
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(&text)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)
+}
+
+fn record(
+    spec: RecordingSpec,
+    rx: std_mpsc::Receiver<RecorderMsg>,
+    mut trace: TraceWriter,
+) -> std::io::Result<RecordingReport> {
+    let mut raw = match &spec.raw {
+        Some(p) => {
+            let f = std::fs::File::options()
+                .write(true)
+                .create_new(true)
+                .open(p)?;
+            let mut w = std::io::BufWriter::with_capacity(1 << 16, f);
+            w.write_all(RAW_MAGIC)?;
+            w.flush()?;
+            Some(w)
+        }
+        None => None,
+    };
+    let mut report = RecordingReport::default();
+    let mut last_flush = Instant::now();
+    let mut dirty = false;
+    loop {
+        let wait = spec.flush_interval.saturating_sub(last_flush.elapsed());
+        match rx.recv_timeout(wait) {
+            Ok(RecorderMsg::Rows(b)) => {
+                report.lost_rows += b.lost_before;
+                for r in b.rows.iter() {
+                    trace.write(r)?;
+                }
+                dirty = true;
+            }
+            Ok(RecorderMsg::Raw(block)) => {
+                if let Some(w) = raw.as_mut() {
+                    write_raw_block(w, &block)?;
+                    report.raw_blocks += 1;
+                    dirty = true;
+                }
+            }
+            Err(std_mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std_mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        if dirty && last_flush.elapsed() >= spec.flush_interval {
+            trace.flush()?;
+            if let Some(w) = raw.as_mut() {
+                w.flush()?;
+            }
+            dirty = false;
+            last_flush = Instant::now();
+        } else if !dirty {
+            last_flush = Instant::now();
+        }
+    }
+    if let Some(mut w) = raw {
+        w.flush()?;
+        w.get_ref().sync_all()?;
+    }
+    report.rows = trace.finish()?;
+    Ok(report)
+}
+
+/// The recording consumer: a thread writing the trace (and the raw file)
+/// from a bounded queue.
+pub struct Recorder {
+    outlet: Outlet<std_mpsc::SyncSender<RecorderMsg>>,
+    raw_enabled: bool,
+    lost_raw_blocks: u64,
+    thread: Option<tokio::task::JoinHandle<std::io::Result<RecordingReport>>>,
+}
+
+impl Recorder {
+    /// Creates the files and starts the writer.
+    ///
+    /// # Errors
+    /// I/O errors creating the trace, the sidecar or the raw file.
+    pub fn start(spec: RecordingSpec, sidecar: &Sidecar) -> std::io::Result<Self> {
+        let trace = TraceWriter::create(&spec.trace)?;
+        write_json_atomic(&spec.sidecar, sidecar)?;
+        let (tx, rx) = std_mpsc::sync_channel(spec.queue.max(1));
+        let raw_enabled = spec.raw.is_some();
+        let thread = tokio::task::spawn_blocking(move || record(spec, rx, trace));
+        Ok(Self {
+            outlet: Outlet::new(tx),
+            raw_enabled,
+            lost_raw_blocks: 0,
+            thread: Some(thread),
+        })
+    }
+
+    /// Queues rows for the trace.
+    pub fn rows(&mut self, rows: &Arc<[TraceRow]>) {
+        self.outlet.offer(rows);
+    }
+
+    /// Queues a raw block (ignored unless raw recording is on).
+    pub fn raw(&mut self, block: &BridgeBlock) {
+        if !self.raw_enabled || self.outlet.closed {
+            return;
+        }
+        match self
+            .outlet
+            .sink
+            .try_send(RecorderMsg::Raw(Arc::new(block.clone())))
+        {
+            Ok(()) => {}
+            Err(std_mpsc::TrySendError::Full(_)) => self.lost_raw_blocks += 1,
+            Err(std_mpsc::TrySendError::Disconnected(_)) => self.outlet.closed = true,
+        }
+    }
+
+    /// True once the writer has stopped (it stops only at an I/O error
+    /// before [`Recorder::finish`]).
+    pub fn failed(&self) -> bool {
+        self.outlet.closed || self.thread.as_ref().is_some_and(|t| t.is_finished())
+    }
+
+    /// Closes the queue, waits for every queued row to reach the disk and
+    /// returns what was written.
+    ///
+    /// # Errors
+    /// The writer's I/O error.
+    pub async fn finish(mut self) -> std::io::Result<RecordingReport> {
+        let lost_rows = self.outlet.lost;
+        let lost_raw = self.lost_raw_blocks;
+        let thread = self.thread.take().expect("recorder joined once");
+        drop(self);
+        let mut report = thread.await.map_err(std::io::Error::other)??;
+        // Rows dropped after the last delivered batch were never announced.
+        report.lost_rows = report.lost_rows.max(lost_rows);
+        report.lost_raw_blocks = lost_raw;
+        Ok(report)
+    }
+}
+
+/// Hands each positioned batch to the recorder and the live subscribers.
+pub struct Fanout {
+    /// The trace recorder.
+    pub recorder: Recorder,
+    live: Arc<LiveHub>,
+    live_lost_at_start: u64,
+}
+
+impl Fanout {
+    /// Delivers to `recorder` and to the subscribers of `live`.
+    pub fn new(recorder: Recorder, live: Arc<LiveHub>) -> Self {
+        let live_lost_at_start = live.lost();
+        Self {
+            recorder,
+            live,
+            live_lost_at_start,
+        }
+    }
+
+    /// Delivers one batch of rows to every consumer, without waiting.
+    pub fn send(&mut self, rows: Vec<TraceRow>) {
+        if rows.is_empty() {
+            return;
+        }
+        let rows: Arc<[TraceRow]> = rows.into();
+        self.recorder.rows(&rows);
+        self.live.deliver(&rows);
+    }
+
+    /// Samples dropped for slow live subscribers during this pass.
+    pub fn live_lost(&self) -> u64 {
+        self.live.lost() - self.live_lost_at_start
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(t: f64) -> TraceRow {
+        TraceRow {
+            t_s: t,
+            x_mm: t,
+            fx_n: 0.0,
+            fz_n: 0.0,
+            uv: [0.0; BRIDGES],
+            position: None,
+        }
+    }
+
+    #[tokio::test]
+    async fn a_slow_subscriber_is_told_what_it_missed_and_the_rest_are_unaffected() {
+        let hub = Arc::new(LiveHub::new(2));
+        let mut slow = hub.subscribe();
+        let mut fast = hub.subscribe();
+        let mut got_fast = 0;
+        for i in 0..10 {
+            let rows: Arc<[TraceRow]> = vec![row(f64::from(i)); 5].into();
+            hub.deliver(&rows);
+            while let Ok(b) = fast.try_recv() {
+                assert_eq!(b.lost_before, 0);
+                got_fast += b.rows.len();
+            }
+        }
+        assert_eq!(got_fast, 50);
+        // The slow one holds two batches; 8 × 5 samples were dropped for it.
+        assert_eq!(hub.lost(), 40);
+        let first = slow.recv().await.unwrap();
+        assert_eq!((first.lost_before, first.rows[0].t_s), (0, 0.0));
+        let _ = slow.recv().await.unwrap();
+        // Its next delivery carries the count of what it missed.
+        hub.deliver(&vec![row(99.0)].into());
+        let next = slow.recv().await.unwrap();
+        assert_eq!(next.lost_before, 40);
+        assert_eq!(next.rows[0].t_s, 99.0);
+    }
+
+    #[tokio::test]
+    async fn closed_subscribers_are_forgotten() {
+        let hub = LiveHub::new(4);
+        let rx = hub.subscribe();
+        assert_eq!(hub.subscribers(), 1);
+        drop(rx);
+        hub.deliver(&vec![row(0.0)].into());
+        assert_eq!(hub.subscribers(), 0);
+        assert_eq!(hub.lost(), 0);
+    }
+
+    #[test]
+    fn raw_blocks_read_back_and_a_torn_tail_is_ignored() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("raw.bin");
+        let block = |seq: u64| BridgeBlock {
+            seq,
+            t0_s: seq as f64 * 0.01,
+            dt_s: 2e-5,
+            lost_samples: seq,
+            samples_uv: (0..500).map(|i| [f64::from(i), 1.5, -2.0, 3.25]).collect(),
+        };
+        let mut bytes = RAW_MAGIC.to_vec();
+        write_raw_block(&mut bytes, &block(0)).unwrap();
+        write_raw_block(&mut bytes, &block(1)).unwrap();
+        let full = bytes.len();
+        write_raw_block(&mut bytes, &block(2)).unwrap();
+        bytes.truncate(full + 100);
+        std::fs::write(&p, &bytes).unwrap();
+        let back = read_raw(&p).unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!((back[1].0, back[1].3), (1, 1));
+        assert_eq!(back[1].4[499], [499.0, 1.5, -2.0, 3.25]);
+        std::fs::write(&p, b"not raw").unwrap();
+        assert!(read_raw(&p).is_err());
+    }
+}
