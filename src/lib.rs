@@ -7,6 +7,7 @@ pub mod blade;
 pub mod config;
 pub mod device;
 pub mod force;
+pub mod plot;
 pub mod positioner;
 pub mod recoat;
 pub mod runs;

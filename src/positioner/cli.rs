@@ -120,11 +120,6 @@ pub fn simulate_cmd(out: &Path, seed: u64) -> Result<String, Failure> {
     Ok(format!("{} rows written to {}", rows.len(), out.display()))
 }
 
-const FONT_PATHS: [&str; 2] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-];
-
 /// `plot --model MODEL.json --sweep SWEEP.csv --out PLOT.svg`: the measured
 /// left-side loop and the model's prediction over it (the model replays the
 /// sweep from the wiped state).
@@ -135,21 +130,7 @@ pub fn plot_cmd(model: &Path, sweep: &Path, out: &Path) -> Result<String, Failur
     use plotters::prelude::*;
     let m = load_model(model)?;
     let rows = files::read_sweep(sweep).map_err(bad_input)?;
-    let font_path = std::env::var("RECOATER_FONT")
-        .ok()
-        .into_iter()
-        .chain(FONT_PATHS.iter().map(|s| s.to_string()))
-        .find(|p| Path::new(p).exists())
-        .ok_or_else(|| {
-            other("no font for the plot: install fonts-dejavu-core or set RECOATER_FONT")
-        })?;
-    let bytes = std::fs::read(&font_path).map_err(|e| other(format!("{font_path}: {e}")))?;
-    plotters::style::register_font(
-        "sans-serif",
-        FontStyle::Normal,
-        Box::leak(bytes.into_boxed_slice()),
-    )
-    .map_err(|_| other(format!("{font_path}: not a usable font")))?;
+    crate::plot::register_font().map_err(other)?;
     let mut side = m.left.clone();
     side.wipe();
     let predicted: Vec<(f64, f64)> = rows
