@@ -558,6 +558,14 @@ impl Config {
                 "each must be within ±100000 µV",
             )?;
         }
+        for v in s.flexure.cross_talk {
+            check(
+                "sim.flexure.cross_talk",
+                v,
+                v.abs() <= 0.5,
+                "each must be within ±0.5 (a fraction of the bridge's own sensitivity)",
+            )?;
+        }
         let w = &s.powder;
         check(
             "sim.powder",
