@@ -17,8 +17,10 @@
 //! A by least squares from loads of known weight at known positions.
 //! Measuring finds the p at which the four signals are best explained by
 //! some (Fz, Fx) — for fixed p that is a 4 × 2 linear least-squares
-//! problem — by a scan over p refined by golden-section search. Pure code.
+//! problem — by a scan over p refined by golden-section search. Pure code;
+//! [`eval`] measures the accuracy on the simulated bridges.
 
+pub mod eval;
 pub mod files;
 
 use nalgebra::{DMatrix, DVector, Matrix4};
@@ -224,15 +226,23 @@ fn condition(a: &Matrix4<f64>) -> f64 {
     if mn > 0.0 { mx / mn } else { f64::INFINITY }
 }
 
-/// Best (Fz, Fx) for fixed p and the squared residual.
-fn solve_at(a: &[Vec<f64>], uv: &[f64; 4], p: f64) -> (f64, f64, f64) {
+/// Sensitivities of the four bridges to (Fz, Fx) at one load position,
+/// µV/N.
+type Columns = [[f64; 2]; 4];
+
+/// The columns of A(p) for Fz and Fx.
+fn matrix_columns(a: &[Vec<f64>], p: f64) -> Columns {
     let terms = a[0].len();
-    // Columns of B(p) for Fz and Fx.
     let mut b = [[0.0; 2]; 4];
     for (k, row) in a.iter().enumerate() {
         b[k][0] = row[0] + row[2] * p + if terms > 4 { row[4] * p * p } else { 0.0 };
         b[k][1] = row[1] + row[3] * p + if terms > 4 { row[5] * p * p } else { 0.0 };
     }
+    b
+}
+
+/// Best (Fz, Fx) for fixed sensitivities and the squared residual.
+fn solve_at(b: &Columns, uv: &[f64; 4]) -> (f64, f64, f64) {
     let (mut g00, mut g01, mut g11, mut h0, mut h1) = (0.0, 0.0, 0.0, 0.0, 0.0);
     for k in 0..4 {
         g00 += b[k][0] * b[k][0];
@@ -253,8 +263,10 @@ fn solve_at(a: &[Vec<f64>], uv: &[f64; 4], p: f64) -> (f64, f64, f64) {
     (fz, fx, r)
 }
 
-fn invert(a: &[Vec<f64>], uv: [f64; 4], min_placed_n: f64) -> Load {
-    let cost = |p: f64| solve_at(a, &uv, p).2;
+/// The load whose position and forces explain `uv` best under the
+/// sensitivities `columns(p)`.
+fn invert_with(columns: impl Fn(f64) -> Columns, uv: [f64; 4], min_placed_n: f64) -> Load {
+    let cost = |p: f64| solve_at(&columns(p), &uv).2;
     let (lo, hi, steps) = (-1.2f64, 1.2f64, 48);
     let mut best = lo;
     for i in 0..=steps {
@@ -276,7 +288,7 @@ fn invert(a: &[Vec<f64>], uv: [f64; 4], min_placed_n: f64) -> Load {
         }
     }
     let p = 0.5 * (x0 + x1);
-    let (fz, fx, _) = solve_at(a, &uv, p);
+    let (fz, fx, _) = solve_at(&columns(p), &uv);
     let big = (fz * fz + fx * fx).sqrt() >= min_placed_n;
     if big {
         Load {
@@ -286,13 +298,17 @@ fn invert(a: &[Vec<f64>], uv: [f64; 4], min_placed_n: f64) -> Load {
         }
     } else {
         // Too small to place: the forces at the blade centre.
-        let (fz, fx, _) = solve_at(a, &uv, 0.0);
+        let (fz, fx, _) = solve_at(&columns(0.0), &uv);
         Load {
             fx_n: fx,
             fz_n: fz,
             position: None,
         }
     }
+}
+
+fn invert(a: &[Vec<f64>], uv: [f64; 4], min_placed_n: f64) -> Load {
+    invert_with(|p| matrix_columns(a, p), uv, min_placed_n)
 }
 
 fn distinct_positions(points: &[CalPoint]) -> Vec<f64> {
@@ -559,24 +575,26 @@ mod tests {
     fn the_matrix_recovers_combined_loads_at_unseen_positions() {
         let cal = Calibration::fit(&thesis_data(&[-1.0, 0.0, 1.0]), vec![]).unwrap();
         let r = FlexureResponse::default();
-        // The simulated flexures interpolate the tables piecewise linearly
-        // in position, which the second-order model follows to within 2 %
-        // of the load and 0.05 in position between calibration points (and
-        // exactly at them). The thesis's combined transfer function cannot
-        // tell the two loads apart at all when both act.
+        // The simulated sensitivities are quadratic in position and the
+        // cross-talk a fixed share of them, which is exactly the 4 × 6
+        // model: without noise the loads and positions come back to
+        // rounding and the golden-section search's resolution, between the
+        // calibration points as well as at them. The thesis's combined
+        // transfer function cannot tell the two loads apart at all when
+        // both act.
         for (fx, fz, p) in [
             (0.8, 0.5, 0.5),
             (0.3, 1.2, -0.4),
+            (-0.6, 0.9, 0.85),
             (1.5, 0.0, 0.25),
             (0.0, 1.0, -0.75),
         ] {
             let l = cal.apply(r.bridges_uv(fx, -fz, p));
-            let scale = fx.max(fz);
             assert!(
-                (l.fx_n - fx).abs() < 0.05 * scale && (l.fz_n - fz).abs() < 0.05 * scale,
+                (l.fx_n - fx).abs() < 1e-8 && (l.fz_n - fz).abs() < 1e-8,
                 "{l:?}"
             );
-            assert!((l.position.unwrap() - p).abs() < 0.05, "{l:?}");
+            assert!((l.position.unwrap() - p).abs() < 1e-8, "{l:?}");
         }
         assert_eq!(cal.loo.len(), 3);
     }
