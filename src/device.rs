@@ -538,8 +538,7 @@ struct Task<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
 /// `None`), gives each its carriage position and adds it to the summary.
 fn position_rows(
     pending: &mut VecDeque<Conditioned>,
-    prev: &StepperStatus,
-    cur: &StepperStatus,
+    axis: &mut AxisHistory,
     t_rec0: f64,
     up_to: Option<f64>,
     acc: &mut SummaryAcc,
@@ -553,28 +552,66 @@ fn position_rows(
         acc.add(s.fx_n, s.fz_n);
         rows.push(TraceRow {
             t_s: s.t_s - t_rec0,
-            x_mm: position_at(prev, cur, s.t_s),
+            x_mm: axis.x_at(s.t_s),
             fx_n: s.fx_n,
             fz_n: s.fz_n,
             uv: s.uv,
             position: s.position,
         });
     }
+    // Later samples are no older than the next pending one, or than the
+    // last one placed.
+    let oldest_needed = pending
+        .front()
+        .map(|s| s.t_s)
+        .or_else(|| rows.last().map(|r| r.t_s + t_rec0));
+    if let Some(t) = oldest_needed {
+        axis.forget_before(t);
+    }
     rows
 }
 
-/// Linear interpolation of the carriage position at device time `t_s`
-/// between two status reads.
-fn position_at(prev: &StepperStatus, cur: &StepperStatus, t_s: f64) -> f64 {
-    let (t0, t1) = (prev.at.as_secs_f64(), cur.at.as_secs_f64());
-    if t1 <= t0 || t_s >= t1 {
-        return cur.position_mm;
+/// The axis status reads of a pass that samples still waiting for their
+/// position may need: positions are interpolated between the two reads
+/// around each sample's time, however late the samples arrive.
+#[derive(Debug, Default)]
+struct AxisHistory {
+    reads: VecDeque<(f64, f64)>,
+}
+
+impl AxisHistory {
+    fn push(&mut self, s: &StepperStatus) {
+        let t = s.at.as_secs_f64();
+        if self.reads.back().is_none_or(|&(t_last, _)| t > t_last) {
+            self.reads.push_back((t, s.position_mm));
+        }
     }
-    if t_s <= t0 {
-        return prev.position_mm;
+
+    /// Drops reads no sample at or after `t_s` needs.
+    fn forget_before(&mut self, t_s: f64) {
+        while self.reads.len() > 2 && self.reads[1].0 <= t_s {
+            self.reads.pop_front();
+        }
     }
-    let w = (t_s - t0) / (t1 - t0);
-    prev.position_mm + w * (cur.position_mm - prev.position_mm)
+
+    /// Linear interpolation at device time `t_s`; the first (last) read
+    /// before (after) the history.
+    fn x_at(&self, t_s: f64) -> f64 {
+        let Some(&(t_first, x_first)) = self.reads.front() else {
+            return 0.0;
+        };
+        if t_s <= t_first {
+            return x_first;
+        }
+        let k = self.reads.partition_point(|&(t, _)| t < t_s);
+        match (self.reads.get(k.wrapping_sub(1)), self.reads.get(k)) {
+            (Some(&(t0, x0)), Some(&(t1, x1))) if t1 > t0 => {
+                x0 + (t_s - t0) / (t1 - t0) * (x1 - x0)
+            }
+            (_, Some(&(_, x))) | (Some(&(_, x)), None) => x,
+            (None, None) => x_first,
+        }
+    }
 }
 
 impl<S, P, B, L> Task<S, P, B, L>
@@ -1192,13 +1229,15 @@ where
         });
 
         self.set_phase(Some(Phase::Pass));
-        let mut prev = self
+        let first = self
             .dev
             .stepper
             .status()
             .await
             .map_err(axis("stepper status"))?;
-        let t_rec0 = prev.at.as_secs_f64();
+        let t_rec0 = first.at.as_secs_f64();
+        let mut history = AxisHistory::default();
+        history.push(&first);
         let recording = &config.recording;
         let spec = RecordingSpec {
             trace: self.runs.trace_path(id),
@@ -1255,8 +1294,10 @@ where
                 let _ = self.dev.stepper.feedhold().await;
                 let _ = self.raise_blade().await;
                 tracing::warn!(run = id, "collision: {why}");
-                let cur = self.dev.stepper.status().await.unwrap_or(prev);
-                let rows = position_rows(&mut pending, &prev, &cur, t_rec0, None, &mut ctx.acc);
+                if let Ok(cur) = self.dev.stepper.status().await {
+                    history.push(&cur);
+                }
+                let rows = position_rows(&mut pending, &mut history, t_rec0, None, &mut ctx.acc);
                 if let Some(f) = ctx.fanout.as_mut() {
                     f.send(rows);
                 }
@@ -1277,14 +1318,12 @@ where
             }
             let done = stopped && block.t0_s >= *arrived_at.get_or_insert(cur.at.as_secs_f64());
             let up_to = (!done).then_some(cur.at.as_secs_f64());
-            let rows = position_rows(&mut pending, &prev, &cur, t_rec0, up_to, &mut ctx.acc);
+            history.push(&cur);
+            let rows = position_rows(&mut pending, &mut history, t_rec0, up_to, &mut ctx.acc);
             ctx.fanout
                 .as_mut()
                 .expect("recording during the pass")
                 .send(rows);
-            if cur.at > prev.at {
-                prev = cur;
-            }
             self.poll_inbox(id)?;
             if done {
                 break;
@@ -1345,7 +1384,7 @@ mod tests {
     }
 
     #[test]
-    fn position_is_interpolated_between_status_reads() {
+    fn position_is_interpolated_between_the_reads_around_each_sample() {
         let st = |t: u64, x: f64| StepperStatus {
             position_mm: x,
             velocity_mm_s: 0.0,
@@ -1353,10 +1392,19 @@ mod tests {
             homed: true,
             at: Duration::from_millis(t),
         };
-        let (a, b) = (st(1000, 10.0), st(1100, 20.0));
-        assert_eq!(position_at(&a, &b, 1.05), 15.0);
-        assert_eq!(position_at(&a, &b, 0.9), 10.0);
-        assert_eq!(position_at(&a, &b, 1.2), 20.0);
+        let mut h = AxisHistory::default();
+        for (t, x) in [(1000, 10.0), (1100, 20.0), (1200, 40.0), (1300, 40.0)] {
+            h.push(&st(t, x));
+        }
+        assert_eq!(h.x_at(1.05), 15.0);
+        // A sample that arrives after later reads still gets the reads
+        // around its own time, not the latest.
+        assert!((h.x_at(1.15) - 30.0).abs() < 1e-9);
+        assert_eq!(h.x_at(0.9), 10.0);
+        assert_eq!(h.x_at(1.4), 40.0);
+        h.forget_before(1.15);
+        assert!((h.x_at(1.15) - 30.0).abs() < 1e-9);
+        assert_eq!(h.reads.len(), 3);
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
