@@ -31,6 +31,10 @@ use tokio::sync::mpsc;
 use crate::force::ForceModel;
 use crate::trace::{TraceRow, TraceWriter};
 
+/// Rows are handed to the consumers in batches spanning at least this much
+/// device time (or at the end of the pass), s.
+pub const BATCH_S: f64 = 0.02;
+
 /// A conditioned sample: tared signals, forces and load position, before its
 /// carriage position is known.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -480,6 +484,8 @@ impl Recorder {
     ///
     /// # Errors
     /// The writer's I/O error.
+    ///
+    /// Call [`Fanout::flush`] first: rows still held there are not written.
     pub async fn finish(mut self) -> std::io::Result<RecordingReport> {
         let lost_rows = self.outlet.lost;
         let lost_raw = self.lost_raw_blocks;
@@ -499,6 +505,7 @@ pub struct Fanout {
     pub recorder: Recorder,
     live: Arc<LiveHub>,
     live_lost_at_start: u64,
+    buf: Vec<TraceRow>,
 }
 
 impl Fanout {
@@ -509,15 +516,29 @@ impl Fanout {
             recorder,
             live,
             live_lost_at_start,
+            buf: Vec::new(),
         }
     }
 
-    /// Delivers one batch of rows to every consumer, without waiting.
+    /// Queues rows; once they span [`BATCH_S`], delivers them to every
+    /// consumer as one batch, without waiting.
     pub fn send(&mut self, rows: Vec<TraceRow>) {
-        if rows.is_empty() {
+        self.buf.extend(rows);
+        let span = match (self.buf.first(), self.buf.last()) {
+            (Some(a), Some(b)) => b.t_s - a.t_s,
+            _ => return,
+        };
+        if span >= BATCH_S {
+            self.flush();
+        }
+    }
+
+    /// Delivers whatever rows are queued.
+    pub fn flush(&mut self) {
+        if self.buf.is_empty() {
             return;
         }
-        let rows: Arc<[TraceRow]> = rows.into();
+        let rows: Arc<[TraceRow]> = std::mem::take(&mut self.buf).into();
         self.recorder.rows(&rows);
         self.live.deliver(&rows);
     }

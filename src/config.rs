@@ -271,10 +271,11 @@ pub struct RecordingConfig {
     /// Longest time a recorded sample stays in memory before it reaches
     /// the trace file, s.
     pub flush_interval_s: f64,
-    /// Queue of the trace recorder, in blocks of samples.
-    pub recorder_queue_blocks: usize,
-    /// Queue of each live subscriber, in blocks of samples.
-    pub live_queue_blocks: usize,
+    /// Queue of the trace recorder, in batches of
+    /// [`crate::acquisition::BATCH_S`] of samples.
+    pub recorder_queue_batches: usize,
+    /// Queue of each live subscriber, in batches.
+    pub live_queue_batches: usize,
 }
 
 impl Default for RecordingConfig {
@@ -282,8 +283,8 @@ impl Default for RecordingConfig {
         Self {
             raw: false,
             flush_interval_s: 0.5,
-            recorder_queue_blocks: 256,
-            live_queue_blocks: 32,
+            recorder_queue_batches: 512,
+            live_queue_batches: 100,
         }
     }
 }
@@ -495,8 +496,11 @@ impl Config {
             "must be in 0 < t <= 1 s",
         )?;
         for (key, v) in [
-            ("recording.recorder_queue_blocks", rec.recorder_queue_blocks),
-            ("recording.live_queue_blocks", rec.live_queue_blocks),
+            (
+                "recording.recorder_queue_batches",
+                rec.recorder_queue_batches,
+            ),
+            ("recording.live_queue_batches", rec.live_queue_batches),
         ] {
             check(
                 key,

@@ -378,7 +378,7 @@ where
             }
         }),
     );
-    let live = Arc::new(LiveHub::new(config.recording.live_queue_blocks));
+    let live = Arc::new(LiveHub::new(config.recording.live_queue_batches));
     let task = Task {
         dev: devices,
         blade,
@@ -487,9 +487,10 @@ struct RunCtx {
 impl RunCtx {
     /// Ends the recording, if one runs: every queued row reaches the disk.
     async fn finish_recording(&mut self) -> Result<(), String> {
-        let Some(f) = self.fanout.take() else {
+        let Some(mut f) = self.fanout.take() else {
             return Ok(());
         };
+        f.flush();
         let live_lost_samples = f.live_lost();
         let rep = f
             .recorder
@@ -1244,7 +1245,7 @@ where
             sidecar: self.runs.run_dir(id).join("trace.json"),
             raw: recording.raw.then(|| self.runs.run_dir(id).join("raw.bin")),
             flush_interval: Duration::from_secs_f64(recording.flush_interval_s),
-            queue: recording.recorder_queue_blocks,
+            queue: recording.recorder_queue_batches,
         };
         let sidecar = Sidecar {
             columns: crate::trace::HEADER.split(',').map(String::from).collect(),
@@ -1300,6 +1301,7 @@ where
                 let rows = position_rows(&mut pending, &mut history, t_rec0, None, &mut ctx.acc);
                 if let Some(f) = ctx.fanout.as_mut() {
                     f.send(rows);
+                    f.flush();
                 }
                 return Err(Abort::Collision(why));
             }
@@ -1486,9 +1488,9 @@ mod pipeline_tests {
         let mut config = Config::default();
         config.sim.time_scale = 5.0;
         config.recording.raw = true;
-        // 64 batches: 1.3 device-seconds, enough for a reader that keeps up
-        // to ride out a scheduling burst, a third of this pass.
-        config.recording.live_queue_blocks = 64;
+        // 64 batches of 20 ms: 1.3 device-seconds, enough for a reader that
+        // keeps up to ride out a scheduling burst, a third of this pass.
+        config.recording.live_queue_batches = 64;
         let m = SimMachine::new(config.machine_spec(), config.sim.clone());
         let dir = tempfile::tempdir().unwrap();
         let runs = Arc::new(RunStore::open(dir.path()).unwrap());

@@ -94,7 +94,7 @@ impl Default for SimParams {
             creep_per_decade: 0.005,
             preisach_grid: 60,
             blade_reference_um: 30.0,
-            block_samples: 1000,
+            block_samples: 100,
             noise_uv: 0.3,
             offsets_uv: [14.2, -9.5, 21.3, -16.8],
             buffer_s: 2.0,
