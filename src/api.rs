@@ -20,6 +20,10 @@ use crate::runs::{RunRecord, RunStore};
 /// What every handler can reach.
 #[derive(Clone)]
 pub struct AppState {
+    /// The calibration session, if one was started since the daemon began.
+    pub calibration: Arc<tokio::sync::Mutex<Option<crate::calseq::Session>>>,
+    /// The simulated machine, when the daemon runs on it.
+    pub sim: Option<sim_hal::SimMachine>,
     /// The device task.
     pub device: DeviceHandle,
     /// The run records.
@@ -82,7 +86,7 @@ impl From<StartError> for ApiError {
             StartError::Busy(_) => StatusCode::CONFLICT,
             StartError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
             StartError::Unavailable | StartError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
-            StartError::Alarm(_) => StatusCode::CONFLICT,
+            StartError::Alarm(_) | StartError::Occupied(_) => StatusCode::CONFLICT,
         };
         Self::new(status, e.to_string())
     }
@@ -100,6 +104,20 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/blade", get(get_blade).put(put_blade))
         .route("/api/v1/home", post(home))
         .route("/api/v1/blade/identify", post(identify))
+        .route(
+            "/api/v1/calibration/sequence",
+            get(calibration::get_session)
+                .post(calibration::start)
+                .delete(calibration::cancel),
+        )
+        .route(
+            "/api/v1/calibration/sequence/confirm",
+            post(calibration::confirm),
+        )
+        .route(
+            "/api/v1/sim/load",
+            axum::routing::put(calibration::sim_place).delete(calibration::sim_clear),
+        )
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .with_state(state)
 }
@@ -192,7 +210,9 @@ impl From<BladeError> for ApiError {
     fn from(e: BladeError) -> Self {
         let status = match e {
             BladeError::Unreachable(_) => StatusCode::UNPROCESSABLE_ENTITY,
-            BladeError::NeedsParking(_) | BladeError::Busy(_) => StatusCode::CONFLICT,
+            BladeError::NeedsParking(_) | BladeError::Busy(_) | BladeError::Occupied(_) => {
+                StatusCode::CONFLICT
+            }
             BladeError::Device(_) => StatusCode::SERVICE_UNAVAILABLE,
         };
         let field = matches!(e, BladeError::Unreachable(_)).then_some("height_um");
@@ -231,4 +251,210 @@ async fn identify(
     State(s): State<AppState>,
 ) -> Result<Json<crate::device::IdentifyReport>, ApiError> {
     Ok(Json(s.device.identify().await?))
+}
+
+/// The scripted weight calibration and the simulated machine's weights.
+mod calibration {
+    use super::*;
+    use crate::calseq::{Axis, Sequence, Session, SessionState};
+
+    /// Body of `POST /api/v1/calibration/sequence` (all optional).
+    #[derive(Debug, Default, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub(super) struct StartRequest {
+        /// A sequence file on the daemon's machine.
+        file: Option<std::path::PathBuf>,
+        /// The sequence itself, as TOML text.
+        sequence: Option<String>,
+    }
+
+    fn no_session() -> ApiError {
+        ApiError::not_found(
+            "calibration session (start one with POST /api/v1/calibration/sequence)",
+        )
+    }
+
+    pub(super) async fn start(
+        State(s): State<AppState>,
+        body: axum::body::Bytes,
+    ) -> Result<Response, ApiError> {
+        let req: StartRequest = if body.iter().all(u8::is_ascii_whitespace) {
+            StartRequest::default()
+        } else {
+            serde_json::from_slice(&body).map_err(|e| {
+                ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    format!("invalid request body: {e}"),
+                )
+            })?
+        };
+        let unprocessable = |m: String| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, m);
+        let sequence = match (req.file, req.sequence) {
+            (Some(_), Some(_)) => {
+                return Err(unprocessable(
+                    "give either `file` or `sequence`, not both".into(),
+                ));
+            }
+            (None, Some(text)) => {
+                Sequence::parse(&text).map_err(|e| unprocessable(format!("sequence: {e}")))?
+            }
+            (Some(f), None) => Sequence::load(&f).map_err(unprocessable)?,
+            (None, None) => {
+                Sequence::load(&s.config.calibration.sequence_file).map_err(unprocessable)?
+            }
+        };
+        let mut slot = s.calibration.lock().await;
+        if let Some(open) = slot.as_ref().filter(|x| x.is_open()) {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                format!(
+                    "calibration session {} is open (step {} of {}); finish or cancel it first",
+                    open.id,
+                    open.step + 1,
+                    open.steps
+                ),
+            ));
+        }
+        let session = Session::start(s.runs.data_dir(), sequence).map_err(|e| {
+            ApiError::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                format!("cannot create the calibration session: {e}"),
+            )
+        })?;
+        tracing::info!(session = %session.id, steps = session.steps, "calibration session started");
+        let body = Json(serde_json::to_value(&session).expect("serialisable"));
+        *slot = Some(session);
+        Ok((StatusCode::CREATED, body).into_response())
+    }
+
+    pub(super) async fn get_session(
+        State(s): State<AppState>,
+    ) -> Result<Json<serde_json::Value>, ApiError> {
+        let slot = s.calibration.lock().await;
+        let session = slot.as_ref().ok_or_else(no_session)?;
+        Ok(Json(serde_json::to_value(session).expect("serialisable")))
+    }
+
+    pub(super) async fn confirm(
+        State(s): State<AppState>,
+    ) -> Result<Json<serde_json::Value>, ApiError> {
+        let (samples, settle_s) = {
+            let mut slot = s.calibration.lock().await;
+            let session = slot.as_mut().ok_or_else(no_session)?;
+            if session.state != SessionState::WaitingForOperator {
+                return Err(ApiError::new(
+                    StatusCode::CONFLICT,
+                    format!(
+                        "calibration session {} is {:?}, not waiting for a confirmation",
+                        session.id, session.state
+                    ),
+                ));
+            }
+            session.state = SessionState::Measuring;
+            (session.sequence.samples, session.sequence.settle_s)
+        };
+        // The lock is not held while the bridges are read, so the session
+        // can be watched meanwhile.
+        let reading = s.device.measure_bridges(samples, settle_s).await;
+        let mut slot = s.calibration.lock().await;
+        let session = slot.as_mut().ok_or_else(no_session)?;
+        if session.state != SessionState::Measuring {
+            // Cancelled while measuring: the reading is not used.
+            return Ok(Json(serde_json::to_value(&*session).expect("serialisable")));
+        }
+        match reading {
+            Ok(r) => {
+                if let Err(e) = session.record(r) {
+                    return Err(ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e));
+                }
+                if session.state == SessionState::Completed {
+                    tracing::info!(session = %session.id, "calibration fitted and stored");
+                }
+            }
+            Err(e) => {
+                // The step can be repeated: the session waits again.
+                session.state = SessionState::WaitingForOperator;
+                return Err(ApiError::new(
+                    StatusCode::CONFLICT,
+                    format!("the reading was not taken: {e}"),
+                ));
+            }
+        }
+        Ok(Json(serde_json::to_value(&*session).expect("serialisable")))
+    }
+
+    pub(super) async fn cancel(
+        State(s): State<AppState>,
+    ) -> Result<Json<serde_json::Value>, ApiError> {
+        let mut slot = s.calibration.lock().await;
+        let session = slot.as_mut().ok_or_else(no_session)?;
+        if !session.is_open() {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                format!(
+                    "calibration session {} has already ended ({:?})",
+                    session.id, session.state
+                ),
+            ));
+        }
+        session.cancel();
+        Ok(Json(serde_json::to_value(&*session).expect("serialisable")))
+    }
+
+    /// A weight on the simulated blade.
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub(super) struct SimLoad {
+        mass_g: f64,
+        axis: Axis,
+        position: f64,
+    }
+
+    fn sim(s: &AppState) -> Result<&sim_hal::SimMachine, ApiError> {
+        s.sim
+            .as_ref()
+            .ok_or_else(|| ApiError::not_found("simulated machine (backend is not \"sim\")"))
+    }
+
+    pub(super) async fn sim_place(
+        State(s): State<AppState>,
+        body: Result<Json<SimLoad>, JsonRejection>,
+    ) -> Result<Json<serde_json::Value>, ApiError> {
+        let m = sim(&s)?;
+        let Json(l) = body?;
+        if !(l.mass_g.is_finite() && (0.0..=5000.0).contains(&l.mass_g)) {
+            return Err(ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                format!("mass_g = {}: must be in 0..=5000 g", l.mass_g),
+            ));
+        }
+        if !(l.position.is_finite() && (-1.0..=1.0).contains(&l.position)) {
+            return Err(ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                format!("position = {}: must be in -1..=1", l.position),
+            ));
+        }
+        let f = l.mass_g * 1e-3 * crate::force::G;
+        let load = match l.axis {
+            Axis::Normal => sim_hal::ExternalLoad {
+                fx_n: 0.0,
+                fz_n: -f,
+                position: l.position,
+            },
+            Axis::Shear => sim_hal::ExternalLoad {
+                fx_n: f,
+                fz_n: 0.0,
+                position: l.position,
+            },
+        };
+        m.place_load(Some(load));
+        Ok(Json(serde_json::to_value(load).expect("serialisable")))
+    }
+
+    pub(super) async fn sim_clear(
+        State(s): State<AppState>,
+    ) -> Result<Json<serde_json::Value>, ApiError> {
+        sim(&s)?.place_load(None);
+        Ok(Json(json!({ "load": null })))
+    }
 }

@@ -198,6 +198,9 @@ pub struct CalibrationConfig {
     /// A calibration from `recoater force fit`; without one, the combined
     /// transfer functions below are used.
     pub file: Option<PathBuf>,
+    /// The weight sequence `POST /api/v1/calibration/sequence` runs unless
+    /// the request names another.
+    pub sequence_file: PathBuf,
     /// Sum of the two normal bridges, µV per N of downward load.
     pub normal_uv_per_n: f64,
     /// Sum of the two shear bridges, µV per N of shear load.
@@ -208,6 +211,7 @@ impl Default for CalibrationConfig {
     fn default() -> Self {
         Self {
             file: None,
+            sequence_file: PathBuf::from("config/calibration-sequence.toml"),
             normal_uv_per_n: -32.7,
             shear_uv_per_n: 20.9,
         }

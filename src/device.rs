@@ -73,6 +73,8 @@ pub enum DaemonState {
     Idle,
     /// Running a recoat cycle.
     Recoating,
+    /// Averaging the bridges for a calibration reading.
+    Measuring,
     /// The device task has ended; commands are refused.
     Stopped,
 }
@@ -145,6 +147,17 @@ pub enum StartError {
     /// The motion controller is in an alarm state.
     #[error("the motion controller is in alarm: {0}; clear it with POST /api/v1/alarm/clear")]
     Alarm(String),
+    /// Another operation (not a run) holds the machine.
+    #[error("the machine is busy: {0}")]
+    Occupied(&'static str),
+}
+
+/// What interrupted a long operation outside a run.
+enum Interrupt {
+    /// The operator asked for a stop; answer once safe.
+    Stop(oneshot::Sender<Option<u64>>),
+    /// The daemon is shutting down.
+    Shutdown,
 }
 
 /// The result of an identification run.
@@ -177,6 +190,9 @@ pub enum BladeError {
     /// A run is in progress.
     #[error("run {0} is in progress")]
     Busy(u64),
+    /// Another operation holds the machine.
+    #[error("the machine is busy: {0}")]
+    Occupied(&'static str),
     /// A device error.
     #[error("{0}")]
     Device(String),
@@ -222,6 +238,15 @@ pub enum Command {
         /// The result.
         reply: oneshot::Sender<Result<(), StartError>>,
     },
+    /// Average the bridges for a calibration reading (machine at rest).
+    MeasureBridges {
+        /// Recorded (decimated) samples to average.
+        samples: usize,
+        /// Wait before averaging, s.
+        settle_s: f64,
+        /// The reading, or why not.
+        reply: oneshot::Sender<Result<crate::calseq::Reading, String>>,
+    },
     /// Clear a motion-controller alarm.
     ClearAlarm {
         /// The result.
@@ -229,6 +254,27 @@ pub enum Command {
     },
     /// Stop, go to the safe state and end the task.
     Shutdown,
+}
+
+impl DeviceHandle {
+    /// Averages `samples` recorded samples of the bridges after waiting
+    /// `settle_s`; refused while a run is in progress.
+    ///
+    /// # Errors
+    /// A message: busy, device error, or the task has ended.
+    pub async fn measure_bridges(
+        &self,
+        samples: usize,
+        settle_s: f64,
+    ) -> Result<crate::calseq::Reading, String> {
+        self.request(|reply| Command::MeasureBridges {
+            samples,
+            settle_s,
+            reply,
+        })
+        .await
+        .unwrap_or_else(|| Err("the device task is not running".into()))
+    }
 }
 
 /// A cheap, cloneable handle to the device task.
@@ -384,6 +430,7 @@ where
         blade,
         force_model,
         live: Arc::clone(&live),
+        shutdown_requested: false,
         config,
         runs,
         rx,
@@ -531,6 +578,8 @@ struct Task<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
     config: Arc<Config>,
     runs: Arc<RunStore>,
     rx: mpsc::Receiver<Command>,
+    /// A shutdown arrived during an operation that had to end first.
+    shutdown_requested: bool,
     status_tx: watch::Sender<MachineStatus>,
     status: MachineStatus,
 }
@@ -624,6 +673,9 @@ where
 {
     async fn run(mut self) {
         loop {
+            if self.shutdown_requested {
+                break;
+            }
             self.refresh_status().await;
             let cmd = tokio::select! {
                 c = self.rx.recv() => c,
@@ -652,6 +704,18 @@ where
                     if r.is_err() {
                         self.make_safe().await;
                     }
+                    let _ = reply.send(r);
+                }
+                Some(Command::MeasureBridges {
+                    samples,
+                    settle_s,
+                    reply,
+                }) => {
+                    self.status.state = DaemonState::Measuring;
+                    self.publish();
+                    let r = self.measure_bridges(samples, settle_s).await;
+                    self.status.state = DaemonState::Idle;
+                    self.publish();
                     let _ = reply.send(r);
                 }
                 Some(Command::ClearAlarm { reply }) => {
@@ -689,6 +753,94 @@ where
         self.status.phase = None;
         self.publish();
         tracing::info!("device task ended in the safe state");
+    }
+
+    /// Answers every queued command except a stop or a shutdown with "busy
+    /// with `what`", and returns the first stop or shutdown (a shutdown is
+    /// also remembered, so the task ends after the operation).
+    fn interrupted(&mut self, what: &'static str) -> Option<Interrupt> {
+        loop {
+            match self.rx.try_recv() {
+                Ok(Command::Stop { reply }) => return Some(Interrupt::Stop(reply)),
+                Ok(Command::Shutdown) | Err(mpsc::error::TryRecvError::Disconnected) => {
+                    self.shutdown_requested = true;
+                    return Some(Interrupt::Shutdown);
+                }
+                Err(mpsc::error::TryRecvError::Empty) => return None,
+                Ok(Command::Recoat { reply, .. }) => {
+                    let _ = reply.send(Err(StartError::Occupied(what)));
+                }
+                Ok(Command::Home { reply } | Command::ClearAlarm { reply }) => {
+                    let _ = reply.send(Err(StartError::Occupied(what)));
+                }
+                Ok(Command::SetBlade { reply, .. }) => {
+                    let _ = reply.send(Err(BladeError::Occupied(what)));
+                }
+                Ok(Command::Identify { reply }) => {
+                    let _ = reply.send(Err(BladeError::Occupied(what)));
+                }
+                Ok(Command::MeasureBridges { reply, .. }) => {
+                    let _ = reply.send(Err(format!("the machine is busy: {what}")));
+                }
+            }
+        }
+    }
+
+    /// Averages the bridges with the machine at rest.
+    async fn measure_bridges(
+        &mut self,
+        samples: usize,
+        settle_s: f64,
+    ) -> Result<crate::calseq::Reading, String> {
+        let samples = samples.clamp(1, crate::calseq::MAX_SAMPLES);
+        self.dev
+            .clock
+            .sleep(Duration::from_secs_f64(settle_s.clamp(0.0, 60.0)))
+            .await;
+        let bridge_err = |e: B::Error| format!("bridge input: {e}");
+        self.dev.bridges.start().await.map_err(bridge_err)?;
+        let mut decimator = hal::bridge::Decimator::new(self.config.bridges.decimation);
+        let mut got = Vec::with_capacity(samples + 64);
+        while got.len() < samples {
+            match self.dev.bridges.read_block().await {
+                Ok(b) => decimator.push(&b, &mut got),
+                Err(e) => {
+                    let _ = self.dev.bridges.stop().await;
+                    return Err(bridge_err(e));
+                }
+            }
+            match self.interrupted("a calibration reading is being taken") {
+                Some(Interrupt::Stop(reply)) => {
+                    let _ = self.dev.bridges.stop().await;
+                    self.make_safe().await;
+                    let _ = reply.send(None);
+                    return Err("the reading was stopped by the operator".into());
+                }
+                Some(Interrupt::Shutdown) => {
+                    let _ = self.dev.bridges.stop().await;
+                    return Err("the daemon is shutting down".into());
+                }
+                None => {}
+            }
+        }
+        self.dev.bridges.stop().await.map_err(bridge_err)?;
+        got.truncate(samples);
+        let n = got.len() as f64;
+        let mean_uv: [f64; 4] =
+            std::array::from_fn(|k| got.iter().map(|s| s.uv[k]).sum::<f64>() / n);
+        let std_uv = std::array::from_fn(|k| {
+            (got.iter()
+                .map(|s| (s.uv[k] - mean_uv[k]).powi(2))
+                .sum::<f64>()
+                / n)
+                .sqrt()
+        });
+        Ok(crate::calseq::Reading {
+            t_s: got.iter().map(|s| s.t_s).sum::<f64>() / n,
+            mean_uv,
+            std_uv,
+            samples: got.len(),
+        })
     }
 
     /// Refuses unless the axis is homed and at x = 0, off the powder.
@@ -744,33 +896,20 @@ where
                 None => None,
             };
             rows.push((self.dev.clock.now_s() - t0, v, heights));
-            if let Ok(cmd) = self.rx.try_recv() {
-                // Only a stop (or shutdown) interrupts; anything else waits.
-                match cmd {
-                    Command::Stop { reply } => {
-                        let _ = reply.send(None);
-                        return Err(BladeError::Device(
-                            "identification stopped by the operator".into(),
-                        ));
-                    }
-                    Command::Shutdown => {
-                        return Err(BladeError::Device(
-                            "identification stopped by shutdown".into(),
-                        ));
-                    }
-                    Command::Recoat { reply, .. } => {
-                        let _ = reply.send(Err(StartError::Busy(0)));
-                    }
-                    Command::SetBlade { reply, .. } => {
-                        let _ = reply.send(Err(BladeError::Busy(0)));
-                    }
-                    Command::Identify { reply } => {
-                        let _ = reply.send(Err(BladeError::Busy(0)));
-                    }
-                    Command::Home { reply } | Command::ClearAlarm { reply } => {
-                        let _ = reply.send(Err(StartError::Busy(0)));
-                    }
+            match self.interrupted("the identification sweep is running") {
+                Some(Interrupt::Stop(reply)) => {
+                    self.make_safe().await;
+                    let _ = reply.send(None);
+                    return Err(BladeError::Device(
+                        "identification stopped by the operator".into(),
+                    ));
                 }
+                Some(Interrupt::Shutdown) => {
+                    return Err(BladeError::Device(
+                        "identification stopped by shutdown".into(),
+                    ));
+                }
+                None => {}
             }
         }
         self.blade.wiped();
@@ -1010,6 +1149,9 @@ where
                 }
                 Ok(Command::Identify { reply }) => {
                     let _ = reply.send(Err(BladeError::Busy(run)));
+                }
+                Ok(Command::MeasureBridges { reply, .. }) => {
+                    let _ = reply.send(Err(StartError::Busy(run).to_string()));
                 }
                 Ok(Command::Stop { reply }) => return Err(Abort::Stop(reply)),
                 Ok(Command::Shutdown) | Err(mpsc::error::TryRecvError::Disconnected) => {

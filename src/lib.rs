@@ -5,6 +5,7 @@
 pub mod acquisition;
 pub mod api;
 pub mod blade;
+pub mod calseq;
 pub mod config;
 pub mod device;
 pub mod force;
@@ -87,9 +88,11 @@ pub async fn serve(
     }
     // Whatever must live as long as the devices (the TinyG emulator).
     let mut _keep_alive: Option<Box<dyn std::any::Any + Send>> = None;
+    let sim;
     let (device, mut device_task) = match config.machine.backend {
         Backend::Sim => {
             let m = sim_hal::SimMachine::new(config.machine_spec(), config.sim.clone());
+            sim = Some(m.clone());
             match config.sim.stepper {
                 sim_hal::SimStepperKind::Model => spawn_devices(
                     m.stepper(),
@@ -123,6 +126,8 @@ pub async fn serve(
         }
     };
     let state = api::AppState {
+        calibration: Arc::default(),
+        sim,
         device: device.clone(),
         runs,
         config,

@@ -238,6 +238,20 @@ struct Plant {
     max_v: f64,
     layer_um: f64,
     moves_accepted: u64,
+    /// A load placed on the blade by hand (calibration weights).
+    external: Option<ExternalLoad>,
+}
+
+/// A static load on the blade, such as a calibration weight.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ExternalLoad {
+    /// Shear force, N, positive against the travel.
+    pub fx_n: f64,
+    /// Normal force, N, positive pushing the blade up (a weight is
+    /// negative).
+    pub fz_n: f64,
+    /// Where it sits along the blade, −1 left flexure … +1 right.
+    pub position: f64,
 }
 
 impl Plant {
@@ -309,6 +323,7 @@ impl SimMachine {
             max_v: 0.0,
             layer_um: 0.0,
             moves_accepted: 0,
+            external: None,
         };
         Self {
             shared: Shared {
@@ -362,6 +377,12 @@ impl SimMachine {
         SimPlatform {
             shared: self.shared.clone(),
         }
+    }
+
+    /// Places a static load on the blade (a calibration weight), or takes
+    /// it off with `None`; the bridges read it from their next sample on.
+    pub fn place_load(&self, load: Option<ExternalLoad>) {
+        self.shared.plant().external = load;
     }
 
     /// The true state of the plant now.
@@ -555,6 +576,9 @@ impl BridgeInput for SimBridges {
         let h_left = p.left.displacement_at(now);
         let h_right = p.right.displacement_at(now);
         let layer = p.layer_um;
+        let external = p
+            .external
+            .map(|e| params.flexure.bridges_uv(e.fx_n, e.fz_n, e.position));
         let gap_left = layer + params.blade_reference_um - h_left;
         let gap_right = layer + params.blade_reference_um - h_right;
         let mut samples_uv = Vec::with_capacity(n);
@@ -566,6 +590,7 @@ impl BridgeInput for SimBridges {
                 .flexure
                 .bridges_uv(load.fx_n, load.fz_n, load.position);
             for (k, s) in uv.iter_mut().enumerate() {
+                *s += external.map_or(0.0, |e| e[k]);
                 *s += params.offsets_uv[k] + noise.sample(&mut self.rng);
             }
             samples_uv.push(uv);

@@ -81,6 +81,14 @@ impl Daemon {
         self.http.post(self.url(path)).json(body).send().unwrap()
     }
 
+    pub fn put_json(&self, path: &str, body: &Value) -> reqwest::blocking::Response {
+        self.http.put(self.url(path)).json(body).send().unwrap()
+    }
+
+    pub fn delete(&self, path: &str) -> reqwest::blocking::Response {
+        self.http.delete(self.url(path)).send().unwrap()
+    }
+
     pub fn post_raw(
         &self,
         path: &str,

@@ -1,0 +1,569 @@
+//! The scripted weight calibration: a sequence file the operator edits, the
+//! prompts it expands to, and a session that records each averaged reading
+//! and fits the calibration at the end.
+//!
+//! A sequence file (TOML):
+//!
+//! ```toml
+//! samples = 1000      # recorded (decimated) samples averaged per reading
+//! settle_s = 0.5      # wait after the operator confirms, before averaging
+//!
+//! [[group]]
+//! axis = "normal"     # or "shear"
+//! position = -1.0     # -1 left flexure, 0 centre, +1 right flexure
+//! masses_g = [1, 2, 5, 10, 20, 50]
+//! ```
+//!
+//! Each group begins with an unloaded reading (the zero the group's loaded
+//! readings are taken against, as the thesis zeroed before each weight);
+//! a `0` in `masses_g` takes another. The readings go to `readings.csv` in
+//! the `CAL.csv` format of `recoater force fit` as they are taken: loaded
+//! rows relative to the latest zero, unloaded rows relative to the first one
+//! (so they show the zero drift over the session).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::force::{Calibration, G};
+
+/// Most readings a reading may average.
+pub const MAX_SAMPLES: usize = 10_000;
+
+/// Loading direction of a group of weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Axis {
+    /// Weights standing on the blade, pressing down.
+    Normal,
+    /// Weights on a string over a pulley, pulling against the travel.
+    Shear,
+}
+
+impl Axis {
+    fn name(self) -> &'static str {
+        match self {
+            Axis::Normal => "normal",
+            Axis::Shear => "shear",
+        }
+    }
+}
+
+/// Weights at one position along one axis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Group {
+    /// Loading direction.
+    pub axis: Axis,
+    /// Position along the blade, −1 … +1.
+    pub position: f64,
+    /// The weights, in order, g (0 = take the weights off and re-zero).
+    pub masses_g: Vec<f64>,
+}
+
+fn default_samples() -> usize {
+    1000
+}
+
+fn default_settle() -> f64 {
+    0.5
+}
+
+/// A calibration sequence as the operator writes it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sequence {
+    /// Recorded samples averaged per reading.
+    #[serde(default = "default_samples")]
+    pub samples: usize,
+    /// Wait after a confirmation before averaging, s.
+    #[serde(default = "default_settle")]
+    pub settle_s: f64,
+    /// The groups, in order.
+    #[serde(rename = "group")]
+    pub groups: Vec<Group>,
+}
+
+/// One prompt of a sequence.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Step {
+    /// Loading direction.
+    pub axis: Axis,
+    /// Position along the blade.
+    pub position: f64,
+    /// Weight on the blade, g (0 = none).
+    pub mass_g: f64,
+    /// What the operator is asked to do.
+    pub prompt: String,
+}
+
+fn where_on_blade(p: f64) -> String {
+    if p == -1.0 {
+        "over the left flexure (position -1)".into()
+    } else if p == 0.0 {
+        "at the blade centre (position 0)".into()
+    } else if p == 1.0 {
+        "over the right flexure (position +1)".into()
+    } else {
+        format!("at position {p:+}")
+    }
+}
+
+impl Sequence {
+    /// Parses and checks a sequence file.
+    ///
+    /// # Errors
+    /// A message naming the file and what is wrong.
+    pub fn load(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("sequence file {}: {e}", path.display()))?;
+        Self::parse(&text).map_err(|e| format!("sequence file {}: {e}", path.display()))
+    }
+
+    /// Parses and checks a sequence from TOML text.
+    ///
+    /// # Errors
+    /// What is wrong, with the key.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let s: Sequence = toml::from_str(text).map_err(|e| e.to_string())?;
+        s.validate()?;
+        Ok(s)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if !(1..=MAX_SAMPLES).contains(&self.samples) {
+            return Err(format!(
+                "samples = {}: must be in 1..={MAX_SAMPLES}",
+                self.samples
+            ));
+        }
+        if !(self.settle_s.is_finite() && (0.0..=60.0).contains(&self.settle_s)) {
+            return Err(format!("settle_s = {}: must be in 0..=60 s", self.settle_s));
+        }
+        if self.groups.is_empty() {
+            return Err("no [[group]]: at least one is needed".into());
+        }
+        for (i, g) in self.groups.iter().enumerate() {
+            let at = format!("group {}", i + 1);
+            if !(g.position.is_finite() && (-1.0..=1.0).contains(&g.position)) {
+                return Err(format!(
+                    "{at}: position = {}: must be in -1..=1",
+                    g.position
+                ));
+            }
+            if g.masses_g.is_empty() {
+                return Err(format!("{at}: masses_g is empty"));
+            }
+            if let Some(m) = g
+                .masses_g
+                .iter()
+                .find(|m| !(m.is_finite() && (0.0..=5000.0).contains(*m)))
+            {
+                return Err(format!("{at}: masses_g has {m}: must be in 0..=5000 g"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The prompts, in order.
+    pub fn steps(&self) -> Vec<Step> {
+        let mut out = Vec::new();
+        for g in &self.groups {
+            let unloaded = |axis| Step {
+                axis,
+                position: g.position,
+                mass_g: 0.0,
+                prompt: "Take all weights off the blade, then confirm (zero reading).".into(),
+            };
+            out.push(unloaded(g.axis));
+            for &m in &g.masses_g {
+                if m == 0.0 {
+                    out.push(unloaded(g.axis));
+                    continue;
+                }
+                let how = match g.axis {
+                    Axis::Normal => "Place",
+                    Axis::Shear => "Hang (string over the pulley, pulling against the travel)",
+                };
+                out.push(Step {
+                    axis: g.axis,
+                    position: g.position,
+                    mass_g: m,
+                    prompt: format!(
+                        "{how} {m} g {}, {} load; then confirm.",
+                        where_on_blade(g.position),
+                        g.axis.name()
+                    ),
+                });
+            }
+        }
+        out
+    }
+}
+
+/// An averaged bridge reading.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Reading {
+    /// Device time at the middle of the averaging window, s.
+    pub t_s: f64,
+    /// Mean of each bridge, µV (not tared).
+    pub mean_uv: [f64; 4],
+    /// Standard deviation of the recorded samples of each bridge, µV.
+    pub std_uv: [f64; 4],
+    /// Recorded samples averaged.
+    pub samples: usize,
+}
+
+/// Where a session stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SessionState {
+    /// Waiting for the operator to do what the prompt says and confirm.
+    WaitingForOperator,
+    /// Averaging a reading.
+    Measuring,
+    /// Every reading is in and the calibration is stored.
+    Completed,
+    /// The fit refused the data, or a reading failed; the readings are kept.
+    Failed,
+    /// Cancelled by the operator; the readings are kept.
+    Cancelled,
+}
+
+/// The fit at the end of a session.
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionResult {
+    /// Id of the stored calibration.
+    pub calibration_id: String,
+    /// The stored calibration, relative to the data directory; name it in
+    /// `calibration.file` to use it.
+    pub calibration_file: String,
+    /// The whole calibration with its statistics.
+    pub calibration: Calibration,
+}
+
+/// A calibration session.
+#[derive(Debug, Clone, Serialize)]
+pub struct Session {
+    /// Session id (also its directory under `calibrations/`).
+    pub id: String,
+    /// Where it stands.
+    pub state: SessionState,
+    /// The sequence it follows.
+    pub sequence: Sequence,
+    /// Index of the current step.
+    pub step: usize,
+    /// Number of steps.
+    pub steps: usize,
+    /// The current prompt (while waiting for the operator).
+    pub prompt: Option<String>,
+    /// The current step.
+    pub current: Option<Step>,
+    /// Readings taken, in order, with their steps.
+    pub readings: Vec<(Step, Reading)>,
+    /// The readings file, relative to the data directory.
+    pub readings_file: String,
+    /// The fit, once completed.
+    pub result: Option<SessionResult>,
+    /// Why it failed.
+    pub error: Option<String>,
+    #[serde(skip)]
+    plan: Vec<Step>,
+    #[serde(skip)]
+    data_dir: PathBuf,
+    #[serde(skip)]
+    first_zero: Option<[f64; 4]>,
+    #[serde(skip)]
+    zero: Option<[f64; 4]>,
+    #[serde(skip)]
+    t0_s: Option<f64>,
+}
+
+const CAL_HEADER: &str =
+    "t_s,mass_g,axis,position,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv";
+
+impl Session {
+    /// Starts a session: creates `calibrations/<id>/` with the sequence and
+    /// an empty readings file.
+    ///
+    /// # Errors
+    /// I/O errors creating the files.
+    pub fn start(data_dir: &Path, sequence: Sequence) -> std::io::Result<Self> {
+        let stamp = humantime::format_rfc3339_seconds(std::time::SystemTime::now())
+            .to_string()
+            .replace([':', '-'], "");
+        let base = data_dir.join("calibrations");
+        std::fs::create_dir_all(&base)?;
+        let mut id = format!("session-{}", stamp.trim_end_matches('Z'));
+        let mut k = 1;
+        while base.join(&id).exists() {
+            k += 1;
+            id = format!("session-{}-{k}", stamp.trim_end_matches('Z'));
+        }
+        let dir = base.join(&id);
+        std::fs::create_dir(&dir)?;
+        let seq_text = toml::to_string(&sequence).map_err(std::io::Error::other)?;
+        std::fs::write(dir.join("sequence.toml"), seq_text)?;
+        let mut f = std::fs::File::options()
+            .write(true)
+            .create_new(true)
+            .open(dir.join("readings.csv"))?;
+        writeln!(f, "{CAL_HEADER}")?;
+        f.sync_all()?;
+        let plan = sequence.steps();
+        let mut s = Self {
+            id: id.clone(),
+            state: SessionState::WaitingForOperator,
+            steps: plan.len(),
+            sequence,
+            step: 0,
+            prompt: None,
+            current: None,
+            readings: Vec::new(),
+            readings_file: format!("calibrations/{id}/readings.csv"),
+            result: None,
+            error: None,
+            plan,
+            data_dir: data_dir.to_path_buf(),
+            first_zero: None,
+            zero: None,
+            t0_s: None,
+        };
+        s.show_step();
+        Ok(s)
+    }
+
+    fn show_step(&mut self) {
+        self.current = self.plan.get(self.step).cloned();
+        self.prompt = self.current.as_ref().map(|s| s.prompt.clone());
+    }
+
+    fn dir(&self) -> PathBuf {
+        self.data_dir.join("calibrations").join(&self.id)
+    }
+
+    /// True while readings can still be taken.
+    pub fn is_open(&self) -> bool {
+        matches!(
+            self.state,
+            SessionState::WaitingForOperator | SessionState::Measuring
+        )
+    }
+
+    /// Records the reading of the current step (appended to the readings
+    /// file and synced) and moves on; after the last step, fits and stores
+    /// the calibration.
+    ///
+    /// # Errors
+    /// I/O errors writing the readings; the session is then failed.
+    pub fn record(&mut self, r: Reading) -> Result<(), String> {
+        let step = self.current.clone().ok_or("the session has no open step")?;
+        let t0 = *self.t0_s.get_or_insert(r.t_s);
+        let rel = |zero: Option<[f64; 4]>| {
+            let z = zero.unwrap_or(r.mean_uv);
+            std::array::from_fn::<f64, 4, _>(|k| r.mean_uv[k] - z[k])
+        };
+        let uv = if step.mass_g == 0.0 {
+            self.first_zero.get_or_insert(r.mean_uv);
+            self.zero = Some(r.mean_uv);
+            rel(self.first_zero)
+        } else {
+            rel(self.zero)
+        };
+        let line = format!(
+            "{:.3},{},{},{},{:.5},{:.5},{:.5},{:.5}\n",
+            r.t_s - t0,
+            step.mass_g,
+            step.axis.name(),
+            step.position,
+            uv[0],
+            uv[1],
+            uv[2],
+            uv[3]
+        );
+        let path = self.dir().join("readings.csv");
+        let written = std::fs::File::options()
+            .append(true)
+            .open(&path)
+            .and_then(|mut f| {
+                f.write_all(line.as_bytes())?;
+                f.sync_data()
+            });
+        if let Err(e) = written {
+            return Err(self.fail(format!("readings file {}: {e}", path.display())));
+        }
+        self.readings.push((step, r));
+        self.step += 1;
+        self.show_step();
+        if self.step < self.plan.len() {
+            self.state = SessionState::WaitingForOperator;
+            return Ok(());
+        }
+        self.finish();
+        Ok(())
+    }
+
+    fn fail(&mut self, why: String) -> String {
+        self.state = SessionState::Failed;
+        self.prompt = None;
+        self.current = None;
+        self.error = Some(why.clone());
+        why
+    }
+
+    /// Fits the readings like `recoater force fit readings.csv` and stores
+    /// the calibration as `calibrations/<calibration id>.json`.
+    fn finish(&mut self) {
+        let readings = self.dir().join("readings.csv");
+        let points = match crate::force::files::read_cal(&readings) {
+            Ok(p) => p,
+            Err(e) => {
+                self.fail(e.to_string());
+                return;
+            }
+        };
+        let cal = match Calibration::fit(&points, vec![self.readings_file.clone()]) {
+            Ok(c) => c,
+            Err(e) => {
+                self.fail(format!("the calibration was refused: {e}"));
+                return;
+            }
+        };
+        let name = format!("calibrations/{}.json", cal.id);
+        let path = self.data_dir.join(&name);
+        if let Err(e) = crate::acquisition::write_json_atomic(&path, &cal) {
+            self.fail(format!("{}: {e}", path.display()));
+            return;
+        }
+        self.result = Some(SessionResult {
+            calibration_id: cal.id.clone(),
+            calibration_file: name,
+            calibration: cal,
+        });
+        self.state = SessionState::Completed;
+        self.prompt = None;
+    }
+
+    /// Marks the reading of the current step as failed.
+    pub fn reading_failed(&mut self, why: String) {
+        self.fail(format!("reading {} failed: {why}", self.step + 1));
+    }
+
+    /// Cancels the session; the readings taken stay on disk.
+    pub fn cancel(&mut self) {
+        self.state = SessionState::Cancelled;
+        self.prompt = None;
+        self.current = None;
+    }
+
+    /// Force of a step's weight, N.
+    pub fn force_n(step: &Step) -> f64 {
+        step.mass_g * 1e-3 * G
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SEQ: &str = r#"
+samples = 100
+settle_s = 0.1
+[[group]]
+axis = "normal"
+position = -1
+masses_g = [10, 0, 20]
+[[group]]
+axis = "shear"
+position = 0.5
+masses_g = [50]
+"#;
+
+    #[test]
+    fn groups_expand_to_zero_readings_and_prompts() {
+        let s = Sequence::parse(SEQ).unwrap();
+        let steps = s.steps();
+        let masses: Vec<f64> = steps.iter().map(|s| s.mass_g).collect();
+        assert_eq!(masses, [0.0, 10.0, 0.0, 20.0, 0.0, 50.0]);
+        assert!(
+            steps[1].prompt.contains("10 g over the left flexure"),
+            "{steps:?}"
+        );
+        assert!(steps[5].prompt.contains("at position +0.5, shear load"));
+    }
+
+    #[test]
+    fn bad_sequences_name_the_key() {
+        for (text, want) in [
+            (
+                "samples = 0\n[[group]]\naxis='normal'\nposition=0\nmasses_g=[1]",
+                "samples = 0",
+            ),
+            (
+                "[[group]]\naxis='normal'\nposition=2\nmasses_g=[1]",
+                "group 1: position = 2",
+            ),
+            ("[[group]]\naxis='up'\nposition=0\nmasses_g=[1]", "axis"),
+            (
+                "[[group]]\naxis='normal'\nposition=0\nmasses_g=[-1]",
+                "masses_g has -1",
+            ),
+            ("samples = 10", "group"),
+            (
+                "[[group]]\naxis='normal'\nposition=0\nmasses_g=[1]\nmass=3",
+                "mass",
+            ),
+        ] {
+            let e = Sequence::parse(text).unwrap_err();
+            assert!(e.contains(want), "{text}: {e}");
+        }
+    }
+
+    #[test]
+    fn readings_are_zeroed_against_the_latest_unloaded_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Session::start(dir.path(), Sequence::parse(SEQ).unwrap()).unwrap();
+        let reading = |t: f64, v: f64| Reading {
+            t_s: t,
+            mean_uv: [v, 2.0 * v, 0.0, 0.0],
+            std_uv: [0.0; 4],
+            samples: 100,
+        };
+        for (i, v) in [5.0, 8.0, 6.0, 9.0, 6.5].into_iter().enumerate() {
+            s.record(reading(10.0 + i as f64, v)).unwrap();
+            assert_eq!(s.state, SessionState::WaitingForOperator);
+        }
+        let text = std::fs::read_to_string(dir.path().join(&s.readings_file)).unwrap();
+        let rows: Vec<Vec<&str>> = text
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').collect())
+            .collect();
+        // zero 5; 10 g → 8 − 5; re-zero at 6 (drift +1 from the first);
+        // 20 g → 9 − 6; zero for the shear group 6.5.
+        let col = |r: usize| rows[r][4].parse::<f64>().unwrap();
+        assert_eq!(
+            [col(0), col(1), col(2), col(3), col(4)],
+            [0.0, 3.0, 1.0, 3.0, 1.5]
+        );
+        assert_eq!(rows[1][0], "1.000");
+        assert_eq!(rows[1][2], "normal");
+        // Too little data to fit: the session fails with the fit's reason,
+        // the readings stay.
+        s.record(reading(15.0, 7.0)).unwrap();
+        assert_eq!(s.state, SessionState::Failed);
+        assert!(
+            s.error.as_ref().unwrap().contains("refused"),
+            "{:?}",
+            s.error
+        );
+        assert_eq!(
+            std::fs::read_to_string(dir.path().join(&s.readings_file))
+                .unwrap()
+                .lines()
+                .count(),
+            7
+        );
+    }
+}
