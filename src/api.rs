@@ -99,6 +99,9 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/recoats", post(start_recoat))
         .route("/api/v1/recoats/{id}", get(get_recoat))
         .route("/api/v1/recoats/{id}/trace", get(get_trace))
+        .route("/api/v1/runs", get(list_runs))
+        .route("/api/v1/runs/{id}", get(get_recoat))
+        .route("/api/v1/runs/{id}/trace", get(get_trace))
         .route("/api/v1/stop", post(stop))
         .route("/api/v1/alarm/clear", post(clear_alarm))
         .route("/api/v1/blade", get(get_blade).put(put_blade))
@@ -147,6 +150,111 @@ async fn start_recoat(
         Json(body),
     )
         .into_response())
+}
+
+/// Query of `GET /api/v1/runs`.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunsQuery {
+    kind: Option<String>,
+    status: Option<String>,
+    since: Option<String>,
+    limit: Option<String>,
+    cursor: Option<String>,
+}
+
+/// Most runs on one page.
+const MAX_PAGE: usize = 1000;
+
+async fn list_runs(
+    State(s): State<AppState>,
+    q: Result<axum::extract::Query<RunsQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let q = q
+        .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, e.body_text()))?
+        .0;
+    let bad = |field: &'static str, message: String| ApiError {
+        status: StatusCode::UNPROCESSABLE_ENTITY,
+        message,
+        field: Some(field),
+    };
+    let state = q
+        .status
+        .as_deref()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            serde_json::from_value::<crate::runs::RunState>(json!(v)).map_err(|_| {
+                bad(
+                    "status",
+                    format!(
+                        "status = {v:?}: must be one of queued, running, completed, aborted, fault, disconnected, collision, interrupted"
+                    ),
+                )
+            })
+        })
+        .transpose()?;
+    let limit = match q.limit.as_deref().filter(|v| !v.is_empty()) {
+        None => 100,
+        Some(v) => v
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=MAX_PAGE).contains(n))
+            .ok_or_else(|| {
+                bad(
+                    "limit",
+                    format!("limit = {v:?}: must be an integer in 1..={MAX_PAGE}"),
+                )
+            })?,
+    };
+    let before_id = q
+        .cursor
+        .as_deref()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            v.parse::<u64>().map_err(|_| {
+                bad(
+                    "cursor",
+                    format!("cursor = {v:?}: use the next_cursor of the previous page"),
+                )
+            })
+        })
+        .transpose()?;
+    let since = q
+        .since
+        .as_deref()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            // A bare date means its midnight, UTC.
+            let full = if v.len() == 10 {
+                format!("{v}T00:00:00Z")
+            } else {
+                v.to_string()
+            };
+            humantime::parse_rfc3339_weak(&full)
+                .map(|t| humantime::format_rfc3339_millis(t).to_string())
+                .map_err(|e| {
+                    bad(
+                        "since",
+                        format!("since = {v:?}: {e} (RFC 3339, e.g. 2026-12-01T00:00:00Z)"),
+                    )
+                })
+        })
+        .transpose()?;
+    let query = crate::runs::RunQuery {
+        kind: q.kind.filter(|k| !k.is_empty()),
+        state,
+        since,
+        before_id,
+        limit,
+    };
+    let runs = s
+        .runs
+        .list(&query)
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    let next_cursor = (runs.len() == limit)
+        .then(|| runs.last().map(|r| r.id.to_string()))
+        .flatten();
+    Ok(Json(json!({ "runs": runs, "next_cursor": next_cursor })))
 }
 
 fn run_id(raw: &str) -> Result<u64, ApiError> {

@@ -112,10 +112,17 @@ fn sigterm_during_a_pass_aborts_the_run_keeps_the_trace_and_exits_cleanly() {
     let status = d.wait_exit(Duration::from_secs(15));
     assert!(status.success(), "{status:?}");
 
-    let rec: Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join(format!("runs/{id}/run.json"))).unwrap(),
-    )
-    .unwrap();
+    // The run is closed in the database file itself.
+    let db = rusqlite::Connection::open(dir.path().join("recoater.db")).unwrap();
+    let (state, json): (String, String) = db
+        .query_row(
+            "SELECT state, record FROM runs WHERE id = ?1",
+            [id as i64],
+            |r| Ok((r.get(0)?, r.get(1)?)),
+        )
+        .unwrap();
+    assert_eq!(state, "aborted");
+    let rec: Value = serde_json::from_str(&json).unwrap();
     assert_eq!(rec["state"], "aborted");
     assert!(rec["message"].as_str().unwrap().contains("shut down"));
     let trace = std::fs::read_to_string(dir.path().join(format!("runs/{id}/trace.csv"))).unwrap();
