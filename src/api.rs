@@ -20,6 +20,8 @@ use crate::runs::{RunRecord, RunStore};
 /// What every handler can reach.
 #[derive(Clone)]
 pub struct AppState {
+    /// The job queue (queued recoats, prints).
+    pub jobs: crate::jobs::Jobs,
     /// The calibration session, if one was started since the daemon began.
     pub calibration: Arc<tokio::sync::Mutex<Option<crate::calseq::Session>>>,
     /// The simulated machine, when the daemon runs on it.
@@ -101,6 +103,9 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/recoats/{id}/trace", get(get_trace))
         .route("/api/v1/runs", get(list_runs))
         .route("/api/v1/stream", get(stream::upgrade))
+        .route("/api/v1/prints", get(prints::list).post(prints::create))
+        .route("/api/v1/prints/{id}", get(prints::get_one))
+        .route("/api/v1/prints/{id}/{action}", post(prints::action))
         .route("/api/v1/runs/{id}", get(get_recoat))
         .route("/api/v1/runs/{id}/trace", get(get_trace))
         .route("/api/v1/stop", post(stop))
@@ -142,7 +147,19 @@ async fn start_recoat(
             message: e.to_string(),
             field: Some(e.field),
         })?;
-    let id = s.device.recoat(params).await?;
+    let id = if req.queue {
+        s.jobs.enqueue_recoat(params)?.id
+    } else {
+        if let Some(why) = s.jobs.busy() {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                format!(
+                    "the machine is taken by the job queue: {why}; send \"queue\": true to queue this recoat"
+                ),
+            ));
+        }
+        s.device.recoat(params).await?
+    };
     let location = format!("/api/v1/recoats/{id}");
     let body = json!({ "id": id, "state": "queued", "location": location });
     Ok((
@@ -297,7 +314,7 @@ async fn get_trace(
 }
 
 async fn stop(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
-    let aborted = s.device.stop().await?;
+    let aborted = s.jobs.stop_all().await?;
     Ok(Json(json!({ "stopped": true, "aborted_run": aborted })))
 }
 
@@ -645,5 +662,110 @@ mod stream {
                 }
             }
         }
+    }
+}
+
+impl From<crate::jobs::JobError> for ApiError {
+    fn from(e: crate::jobs::JobError) -> Self {
+        use crate::jobs::JobError;
+        let status = match e {
+            JobError::NotFound(_) => StatusCode::NOT_FOUND,
+            JobError::Conflict { .. } => StatusCode::CONFLICT,
+            JobError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        };
+        Self::new(status, e.to_string())
+    }
+}
+
+/// Multi-layer prints.
+mod prints {
+    use super::*;
+    use crate::jobs::PrintRecord;
+
+    /// Body of `POST /api/v1/prints`.
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub(super) struct PrintRequest {
+        layers: u32,
+        velocity_mm_s: f64,
+        layer_um: f64,
+        travel_mm: Option<f64>,
+        blade_height_um: Option<f64>,
+        dwell_s: Option<f64>,
+    }
+
+    /// Most layers in one print.
+    const MAX_LAYERS: u32 = 100_000;
+
+    pub(super) async fn create(
+        State(s): State<AppState>,
+        body: Result<Json<PrintRequest>, JsonRejection>,
+    ) -> Result<Response, ApiError> {
+        let Json(req) = body?;
+        let bad = |field: &'static str, message: String| ApiError {
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            message,
+            field: Some(field),
+        };
+        if !(1..=MAX_LAYERS).contains(&req.layers) {
+            return Err(bad(
+                "layers",
+                format!("layers = {}: must be in 1..={MAX_LAYERS}", req.layers),
+            ));
+        }
+        if let Some(d) = req.dwell_s {
+            if !(d.is_finite() && (0.0..=86_400.0).contains(&d)) {
+                return Err(bad(
+                    "dwell_s",
+                    format!("dwell_s = {d}: must be in 0..=86400 s"),
+                ));
+            }
+        }
+        let recoat = RecoatRequest {
+            velocity_mm_s: req.velocity_mm_s,
+            layer_um: req.layer_um,
+            travel_mm: req.travel_mm,
+            blade_height_um: req.blade_height_um,
+            queue: true,
+        };
+        let params = recoat
+            .validate(&s.config, s.max_level_um)
+            .map_err(|e| bad(e.field, e.to_string()))?;
+        let p = s.jobs.create_print(req.layers, params, req.dwell_s)?;
+        let location = format!("/api/v1/prints/{}", p.id);
+        Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(p)).into_response())
+    }
+
+    fn print_id(raw: &str) -> Result<u64, ApiError> {
+        raw.parse()
+            .map_err(|_| ApiError::not_found(format_args!("print {raw:?}")))
+    }
+
+    pub(super) async fn get_one(
+        State(s): State<AppState>,
+        Path(raw): Path<String>,
+    ) -> Result<Json<PrintRecord>, ApiError> {
+        Ok(Json(s.jobs.print(print_id(&raw)?)?))
+    }
+
+    pub(super) async fn list(
+        State(s): State<AppState>,
+    ) -> Result<Json<serde_json::Value>, ApiError> {
+        Ok(Json(json!({ "prints": s.jobs.prints(100)? })))
+    }
+
+    pub(super) async fn action(
+        State(s): State<AppState>,
+        Path((raw, action)): Path<(String, String)>,
+    ) -> Result<Json<PrintRecord>, ApiError> {
+        let id = print_id(&raw)?;
+        let p = match action.as_str() {
+            "continue" => s.jobs.continue_print(id)?,
+            "pause" => s.jobs.pause(id)?,
+            "resume" => s.jobs.resume(id)?,
+            "cancel" => s.jobs.cancel(id).await?,
+            _ => return Err(ApiError::new(StatusCode::NOT_FOUND, "no such endpoint")),
+        };
+        Ok(Json(p))
     }
 }

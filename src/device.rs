@@ -210,6 +210,9 @@ pub enum Command {
     Recoat {
         /// Validated parameters.
         params: RecoatParams,
+        /// A queued run already in the store to carry out; a new recoat run
+        /// if `None`.
+        run: Option<u64>,
         /// Run id or refusal.
         reply: oneshot::Sender<Result<u64, StartError>>,
     },
@@ -299,9 +302,28 @@ impl DeviceHandle {
     /// # Errors
     /// [`StartError`].
     pub async fn recoat(&self, params: RecoatParams) -> Result<u64, StartError> {
-        self.request(|reply| Command::Recoat { params, reply })
-            .await
-            .unwrap_or(Err(StartError::Unavailable))
+        self.request(|reply| Command::Recoat {
+            params,
+            run: None,
+            reply,
+        })
+        .await
+        .unwrap_or(Err(StartError::Unavailable))
+    }
+
+    /// Carries out run `id`, stored `queued` beforehand (a queued recoat or
+    /// a print layer), with `params`.
+    ///
+    /// # Errors
+    /// [`StartError`]; the run stays queued then.
+    pub async fn run_queued(&self, id: u64, params: RecoatParams) -> Result<u64, StartError> {
+        self.request(|reply| Command::Recoat {
+            params,
+            run: Some(id),
+            reply,
+        })
+        .await
+        .unwrap_or(Err(StartError::Unavailable))
     }
 
     /// Stops and waits until the machine is safe; returns the aborted run.
@@ -730,11 +752,18 @@ where
                     }
                     let _ = reply.send(r);
                 }
-                Some(Command::Recoat { params, reply }) => match self.ready_for_motion().await {
+                Some(Command::Recoat { params, run, reply }) => match self.ready_for_motion().await
+                {
                     Err(e) => {
                         let _ = reply.send(Err(e));
                     }
-                    Ok(()) => match self.runs.create(params) {
+                    Ok(()) => match run.map_or_else(
+                        || self.runs.create(params),
+                        |id| match self.runs.get(id) {
+                            Some(r) if r.state == RunState::Queued => Ok(r),
+                            _ => Err(crate::runs::StoreError::NotFound(id)),
+                        },
+                    ) {
                         Ok(rec) => {
                             let _ = reply.send(Ok(rec.id));
                             if self.run_recoat(rec.id, params).await {

@@ -9,6 +9,7 @@ pub mod calseq;
 pub mod config;
 pub mod device;
 pub mod force;
+pub mod jobs;
 pub mod plot;
 pub mod positioner;
 pub mod recoat;
@@ -125,7 +126,10 @@ pub async fn serve(
             ));
         }
     };
+    let jobs = jobs::Jobs::start(Arc::clone(&runs), device.clone())
+        .map_err(|e| ServeError::Backend(format!("job queue: {e}")))?;
     let state = api::AppState {
+        jobs,
         calibration: Arc::default(),
         sim,
         device: device.clone(),

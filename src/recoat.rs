@@ -17,6 +17,10 @@ pub struct RecoatRequest {
     pub travel_mm: Option<f64>,
     /// Blade-mount height for the pass, µm down; the configured one if absent.
     pub blade_height_um: Option<f64>,
+    /// Queue behind running jobs instead of being refused while the machine
+    /// is busy.
+    #[serde(default)]
+    pub queue: bool,
 }
 
 /// Validated parameters of one recoat.
@@ -113,6 +117,7 @@ mod tests {
             layer_um: layer,
             travel_mm: None,
             blade_height_um: None,
+            queue: false,
         }
     }
 

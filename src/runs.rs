@@ -193,6 +193,13 @@ const MIGRATIONS: &[&str] = &[
     CREATE INDEX runs_kind_state ON runs (kind, state, id);
     CREATE INDEX runs_state ON runs (state, id);
     CREATE INDEX runs_created ON runs (created_at);",
+    // 2: prints, their record as JSON.
+    "CREATE TABLE prints (
+        id INTEGER PRIMARY KEY,
+        state TEXT NOT NULL,
+        created_at TEXT NOT NULL,
+        record TEXT NOT NULL
+    );",
 ];
 
 /// Filters of a run listing.
@@ -497,6 +504,72 @@ impl RunStore {
                 None
             }
         }
+    }
+
+    /// Stores a print record (new or changed), as JSON with its state.
+    ///
+    /// # Errors
+    /// Database errors; nothing changes then.
+    pub fn put_print<T: Serialize>(
+        &self,
+        id: u64,
+        state: &str,
+        created_at: &str,
+        record: &T,
+    ) -> Result<(), StoreError> {
+        let json = serde_json::to_string(record).expect("records serialise");
+        self.lock()
+            .execute(
+                "INSERT INTO prints (id, state, created_at, record) VALUES (?1, ?2, ?3, ?4)
+                 ON CONFLICT (id) DO UPDATE SET state = ?2, record = ?4",
+                params![id as i64, state, created_at, json],
+            )
+            .map_err(|e| self.db_err(e))?;
+        Ok(())
+    }
+
+    /// The next free print id.
+    ///
+    /// # Errors
+    /// Database errors.
+    pub fn next_print_id(&self) -> Result<u64, StoreError> {
+        let last: Option<i64> = self
+            .lock()
+            .query_row("SELECT MAX(id) FROM prints", [], |r| r.get(0))
+            .map_err(|e| self.db_err(e))?;
+        Ok(last.map_or(1, |k| k as u64 + 1))
+    }
+
+    /// Print records as JSON, newest first; only `id` if given.
+    ///
+    /// # Errors
+    /// Database errors or an unreadable record.
+    pub fn prints<T: serde::de::DeserializeOwned>(
+        &self,
+        id: Option<u64>,
+        limit: usize,
+    ) -> Result<Vec<T>, StoreError> {
+        let db = self.lock();
+        let mut stmt = db
+            .prepare_cached(
+                "SELECT id, record FROM prints WHERE (?1 IS NULL OR id = ?1) ORDER BY id DESC LIMIT ?2",
+            )
+            .map_err(|e| self.db_err(e))?;
+        let rows = stmt
+            .query_map(params![id.map(|v| v as i64), limit as i64], |r| {
+                Ok((r.get::<_, i64>(0)?, r.get::<_, String>(1)?))
+            })
+            .and_then(Iterator::collect::<Result<Vec<_>, _>>)
+            .map_err(|e| self.db_err(e))?;
+        rows.into_iter()
+            .map(|(id, j)| {
+                serde_json::from_str(&j).map_err(|e| StoreError::Corrupt {
+                    path: self.db_path.clone(),
+                    id: id as u64,
+                    message: format!("print record: {e}"),
+                })
+            })
+            .collect()
     }
 
     /// Runs matching `q`, newest first.
