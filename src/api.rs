@@ -128,6 +128,10 @@ pub fn app(state: AppState) -> Router {
             axum::routing::put(calibration::sim_place).delete(calibration::sim_clear),
         )
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
+        .layer(axum::middleware::from_fn_with_state(
+            Arc::new(state.config.auth.clone()),
+            crate::auth::check,
+        ))
         .with_state(state)
 }
 

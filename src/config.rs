@@ -67,6 +67,8 @@ pub struct Config {
     pub collision: CollisionConfig,
     /// Trace recording and the live stream.
     pub recording: RecordingConfig,
+    /// API tokens.
+    pub auth: crate::auth::AuthConfig,
     /// TinyG serial line (hardware backend).
     pub tinyg: Option<TinygConfig>,
     /// DAQ channel names (hardware backend).
@@ -364,6 +366,20 @@ impl Config {
     /// # Errors
     /// The first key found out of range.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.auth
+            .validate()
+            .map_err(|allowed| ConfigError::Invalid {
+                key: "auth.tokens",
+                value: format!("{} token(s)", self.auth.tokens.len()),
+                allowed,
+            })?;
+        if !self.daemon.listen.is_loopback() && !self.auth.enabled() {
+            return Err(ConfigError::Invalid {
+                key: "daemon.listen",
+                value: self.daemon.listen.to_string(),
+                allowed: "a non-loopback address needs API tokens: add [[auth.tokens]] (see `recoater token new`)".into(),
+            });
+        }
         let a = &self.axis;
         check(
             "axis.soft_min_mm",

@@ -4,6 +4,7 @@
 
 pub mod acquisition;
 pub mod api;
+pub mod auth;
 pub mod blade;
 pub mod calseq;
 pub mod config;

@@ -55,6 +55,49 @@ enum Cmd {
         #[command(subcommand)]
         command: ForceCmd,
     },
+    /// Make API tokens and their hashes for `[[auth.tokens]]`.
+    Token {
+        #[command(subcommand)]
+        command: TokenCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum TokenCmd {
+    /// A new random token, with the configuration entry that accepts it.
+    New {
+        /// Who will hold it.
+        #[arg(long)]
+        name: String,
+        /// `viewer` (read, stream, stop) or `operator` (everything).
+        #[arg(long, value_parser = ["viewer", "operator"])]
+        role: String,
+    },
+    /// The SHA-256 of a token read from standard input.
+    Hash,
+}
+
+fn token_cmd(c: &TokenCmd) -> Result<String, String> {
+    match c {
+        TokenCmd::New { name, role } => {
+            let token = recoater::auth::new_token();
+            let hash = recoater::auth::hash_token(&token);
+            Ok(format!(
+                "token (give it to {name}; it is not stored anywhere): {token}\n\n\
+                 [[auth.tokens]]\nname = {name:?}\nrole = \"{role}\"\nsha256 = \"{hash}\""
+            ))
+        }
+        TokenCmd::Hash => {
+            let mut line = String::new();
+            std::io::stdin()
+                .read_line(&mut line)
+                .map_err(|e| format!("standard input: {e}"))?;
+            if line.trim().is_empty() {
+                return Err("no token on standard input".into());
+            }
+            Ok(recoater::auth::hash_token(&line))
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -274,8 +317,22 @@ fn main() -> ExitCode {
             }
         };
     }
+    if let Cmd::Token { command } = &cli.command {
+        return match token_cmd(command) {
+            Ok(msg) => {
+                println!("{msg}");
+                ExitCode::SUCCESS
+            }
+            Err(msg) => {
+                eprintln!("recoater: {msg}");
+                ExitCode::from(2)
+            }
+        };
+    }
     let result = match cli.command {
-        Cmd::Positioner { .. } | Cmd::Force { .. } => unreachable!("handled above"),
+        Cmd::Positioner { .. } | Cmd::Force { .. } | Cmd::Token { .. } => {
+            unreachable!("handled above")
+        }
         Cmd::CheckConfig { file } => load(&file).map(|c| {
             println!("{}: ok (backend {:?})", file.display(), c.machine.backend);
         }),

@@ -36,6 +36,38 @@ impl Daemon {
     }
 
     pub fn start_with(config: &Path, data_dir: &Path, time_scale: f64, stepper: &str) -> Self {
+        Self::spawn(
+            config,
+            data_dir,
+            time_scale,
+            stepper,
+            "warn",
+            Stdio::inherit(),
+        )
+    }
+
+    /// Starts with `RUST_LOG=debug`, the log going to `log`.
+    #[allow(dead_code)]
+    pub fn start_logged(config: &Path, data_dir: &Path, time_scale: f64, log: &Path) -> Self {
+        let f = std::fs::File::create(log).unwrap();
+        Self::spawn(
+            config,
+            data_dir,
+            time_scale,
+            "model",
+            "debug",
+            Stdio::from(f),
+        )
+    }
+
+    fn spawn(
+        config: &Path,
+        data_dir: &Path,
+        time_scale: f64,
+        stepper: &str,
+        log_level: &str,
+        stderr: Stdio,
+    ) -> Self {
         let mut child = Command::new(env!("CARGO_BIN_EXE_recoater"))
             .args(["serve", "--config"])
             .arg(config)
@@ -43,9 +75,9 @@ impl Daemon {
             .arg(data_dir)
             .args(["--time-scale", &time_scale.to_string()])
             .args(["--sim-stepper", stepper])
-            .env("RUST_LOG", "warn")
+            .env("RUST_LOG", log_level)
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(stderr)
             .spawn()
             .expect("start recoater");
         let stdout = child.stdout.take().unwrap();
