@@ -103,6 +103,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/recoats/{id}/trace", get(get_trace))
         .route("/api/v1/runs", get(list_runs))
         .route("/api/v1/stream", get(stream::upgrade))
+        .route("/metrics", get(metrics))
         .route("/api/v1/prints", get(prints::list).post(prints::create))
         .route("/api/v1/prints/{id}", get(prints::get_one))
         .route("/api/v1/prints/{id}/{action}", post(prints::action))
@@ -133,6 +134,51 @@ pub fn app(state: AppState) -> Router {
             crate::auth::check,
         ))
         .with_state(state)
+}
+
+async fn metrics(State(s): State<AppState>) -> Result<Response, ApiError> {
+    let runs = s
+        .runs
+        .counts()
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    let st = s.device.status();
+    let busy = f64::from(u8::from(st.state != crate::device::DaemonState::Idle));
+    let linked = st.link.map_or(1.0, |l| {
+        f64::from(u8::from(l != hal::stepper::LinkState::Disconnected))
+    });
+    let text = s.device.metrics().render(
+        &runs,
+        &[
+            (
+                "recoater_live_subscribers",
+                "Live stream subscribers.",
+                s.device.live().subscribers() as f64,
+            ),
+            (
+                "recoater_busy",
+                "1 while a run or reading is in progress.",
+                busy,
+            ),
+            (
+                "recoater_stepper_link_up",
+                "1 while the motion controller's link is up.",
+                linked,
+            ),
+            (
+                "recoater_bridge_sample_rate_hz",
+                "Configured bridge sample rate, S/s.",
+                hal::bridge::SampleRate::BASE_HZ / f64::from(s.config.bridges.sample_rate_divisor),
+            ),
+        ],
+    );
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        text,
+    )
+        .into_response())
 }
 
 async fn status(State(s): State<AppState>) -> Json<MachineStatus> {

@@ -286,6 +286,7 @@ pub struct DeviceHandle {
     tx: mpsc::Sender<Command>,
     status: watch::Receiver<MachineStatus>,
     live: Arc<LiveHub>,
+    metrics: Arc<crate::metrics::Metrics>,
 }
 
 impl DeviceHandle {
@@ -406,6 +407,11 @@ impl DeviceHandle {
     pub fn live(&self) -> &LiveHub {
         &self.live
     }
+
+    /// The device task's counters.
+    pub fn metrics(&self) -> &crate::metrics::Metrics {
+        &self.metrics
+    }
 }
 
 /// Starts the device task.
@@ -447,11 +453,13 @@ where
         }),
     );
     let live = Arc::new(LiveHub::new(config.recording.live_queue_batches));
+    let metrics = Arc::new(crate::metrics::Metrics::default());
     let task = Task {
         dev: devices,
         blade,
         force_model,
         live: Arc::clone(&live),
+        metrics: Arc::clone(&metrics),
         shutdown_requested: false,
         config,
         runs,
@@ -465,6 +473,7 @@ where
             tx,
             status: status_rx,
             live,
+            metrics,
         },
         join,
     )
@@ -597,6 +606,7 @@ struct Task<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
     blade: Blade,
     force_model: Arc<crate::force::ForceModel>,
     live: Arc<LiveHub>,
+    metrics: Arc<crate::metrics::Metrics>,
     config: Arc<Config>,
     runs: Arc<RunStore>,
     rx: mpsc::Receiver<Command>,
@@ -1274,20 +1284,29 @@ where
                 true,
             ),
             Err(Abort::Fault(m)) => {
+                crate::metrics::Metrics::add(&self.metrics.device_faults, 1);
                 self.status.last_error = Some(m.clone());
                 (RunState::Fault, Some(m), None, false)
             }
             Err(Abort::Disconnected(m)) => {
+                crate::metrics::Metrics::add(&self.metrics.link_losses, 1);
                 self.status.last_error = Some(m.clone());
                 (RunState::Disconnected, Some(m), None, false)
             }
             Err(Abort::Collision(m)) => {
+                crate::metrics::Metrics::add(&self.metrics.collision_trips, 1);
                 self.status.last_error = Some(m.clone());
                 (RunState::Collision, Some(m), None, false)
             }
         };
         let summary = ctx.acc.summary();
         let (lost, range, recording) = (ctx.lost_samples, ctx.piezo_range, ctx.recording);
+        if let Some(r) = recording {
+            crate::metrics::Metrics::add(
+                &self.metrics.consumer_lost_samples,
+                r.recorder_lost_samples + r.live_lost_samples,
+            );
+        }
         self.store(id, |r| {
             r.state = state;
             r.finished_at = Some(now_rfc3339());
@@ -1317,6 +1336,10 @@ where
             .read_block()
             .await
             .map_err(fault("bridge input"))?;
+        use crate::metrics::Metrics;
+        Metrics::add(&self.metrics.bridge_blocks, 1);
+        Metrics::add(&self.metrics.bridge_samples, b.samples_uv.len() as u64);
+        Metrics::add(&self.metrics.bridge_lost_samples, b.lost_samples);
         if b.lost_samples > 0 {
             tracing::warn!(run = ctx.id, lost = b.lost_samples, "bridge samples lost");
             ctx.lost_samples += b.lost_samples;

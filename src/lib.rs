@@ -11,6 +11,7 @@ pub mod config;
 pub mod device;
 pub mod force;
 pub mod jobs;
+pub mod metrics;
 pub mod plot;
 pub mod positioner;
 pub mod recoat;

@@ -572,6 +572,24 @@ impl RunStore {
             .collect()
     }
 
+    /// Number of runs per (kind, state).
+    ///
+    /// # Errors
+    /// Database errors.
+    pub fn counts(&self) -> Result<Vec<(String, String, u64)>, StoreError> {
+        let db = self.lock();
+        let mut stmt = db
+            .prepare_cached(
+                "SELECT kind, state, COUNT(*) FROM runs GROUP BY kind, state ORDER BY kind, state",
+            )
+            .map_err(|e| self.db_err(e))?;
+        stmt.query_map([], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get::<_, i64>(2)? as u64))
+        })
+        .and_then(Iterator::collect)
+        .map_err(|e| self.db_err(e))
+    }
+
     /// Runs matching `q`, newest first.
     ///
     /// # Errors

@@ -66,4 +66,31 @@ fn a_part_in_the_way_ends_the_run_in_collision_with_the_blade_up() {
     );
     let peak = trace.rows.iter().map(|r| r[3]).fold(0.0f64, f64::max);
     assert!(peak > 1.0, "the trace shows the contact force: {peak}");
+
+    // The trip is counted in the metrics, and the run in the history.
+    let r = d.get("/metrics");
+    assert!(
+        r.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("text/plain")
+    );
+    let m = r.text().unwrap();
+    assert!(m.contains("\nrecoater_collision_trips_total 1\n"), "{m}");
+    assert!(
+        m.contains("recoater_runs{kind=\"recoat\",state=\"collision\"} 1\n"),
+        "{m}"
+    );
+    let samples: u64 = m
+        .lines()
+        .find_map(|l| l.strip_prefix("recoater_bridge_samples_total "))
+        .unwrap()
+        .parse()
+        .unwrap();
+    // At least the pass's samples: 1000 recorded rows × 50 raw samples.
+    assert!(samples >= trace.rows.len() as u64 * 50, "{samples}");
+    assert!(
+        m.contains("\nrecoater_bridge_lost_samples_total 0\n"),
+        "{m}"
+    );
 }
