@@ -32,10 +32,20 @@ pub struct PositionerModel {
     pub baseline_right: Baselines,
 }
 
+/// A number for a message: fixed-point when modest, scientific otherwise.
+fn short(v: f64) -> String {
+    if v.abs() < 1e6 {
+        format!("{v:.3}")
+    } else {
+        format!("{v:.3e}")
+    }
+}
+
 /// A target outside what the blade can reach.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error(
-    "{side} target {target_um:.3} µm is outside the achievable range {min_um:.3}..={max_um:.3} µm"
+    "{side} target {} µm is outside the achievable range {min_um:.3}..={max_um:.3} µm",
+    short(*target_um)
 )]
 pub struct Unreachable {
     /// `left` or `right`.
