@@ -130,7 +130,7 @@ fn bad_input_always_gets_a_4xx_with_a_message_and_nothing_moves() {
                 &method,
                 path,
                 "application/json",
-                text[..cut].as_bytes().to_vec(),
+                text.as_bytes()[..cut].to_vec(),
             );
         }
         for field in &required {
