@@ -8,6 +8,7 @@ pub mod auth;
 pub mod blade;
 pub mod calseq;
 pub mod config;
+pub mod ctl;
 pub mod device;
 pub mod force;
 pub mod jobs;

@@ -60,6 +60,127 @@ enum Cmd {
         #[command(subcommand)]
         command: TokenCmd,
     },
+    /// Talk to a running daemon.
+    Ctl {
+        /// The daemon.
+        #[arg(long, env = "RECOATER_URL", default_value = "http://127.0.0.1:8470")]
+        url: String,
+        /// API token, if the daemon needs one.
+        #[arg(long, env = "RECOATER_TOKEN", hide_env_values = true)]
+        token: Option<String>,
+        #[command(subcommand)]
+        command: CtlCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum CtlCmd {
+    /// The machine's state in one line.
+    Status,
+    /// Start a recoat and follow it to its end.
+    Recoat {
+        /// Blade velocity, mm/s.
+        #[arg(long)]
+        velocity: f64,
+        /// Layer thickness, µm.
+        #[arg(long)]
+        layer: f64,
+        /// Pass length, mm (default: the configured travel).
+        #[arg(long)]
+        travel: Option<f64>,
+        /// Blade height, µm down (default: the configured one).
+        #[arg(long)]
+        blade_height: Option<f64>,
+        /// Queue behind running jobs instead of being refused.
+        #[arg(long)]
+        queue: bool,
+        /// Return once it is accepted.
+        #[arg(long)]
+        no_wait: bool,
+    },
+    /// Recent runs.
+    Runs {
+        /// Only this kind (`recoat`, `print_layer`, …).
+        #[arg(long)]
+        kind: Option<String>,
+        /// Only this state.
+        #[arg(long)]
+        status: Option<String>,
+        /// How many.
+        #[arg(long, default_value_t = 20)]
+        limit: usize,
+        /// The next page (from the previous listing).
+        #[arg(long)]
+        cursor: Option<String>,
+    },
+    /// Download a run's trace.
+    Trace {
+        /// Run id.
+        id: u64,
+        /// Where to write it.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Stop everything: the safe state.
+    Stop,
+    /// Run the weight calibration sequence with prompts on this terminal.
+    Calibrate {
+        /// A sequence file (default: the daemon's `calibration.sequence_file`).
+        file: Option<PathBuf>,
+    },
+    /// Print the live stream.
+    Watch {
+        /// Stop after this many messages.
+        #[arg(long)]
+        count: Option<usize>,
+    },
+}
+
+fn ctl_cmd(url: &str, token: Option<String>, c: CtlCmd) -> Result<String, (u8, String)> {
+    use recoater::ctl;
+    if let CtlCmd::Watch { count } = c {
+        return ctl::watch(url, token.as_deref(), count);
+    }
+    let client = ctl::Client::new(url, token)?;
+    match c {
+        CtlCmd::Status => ctl::status(&client),
+        CtlCmd::Recoat {
+            velocity,
+            layer,
+            travel,
+            blade_height,
+            queue,
+            no_wait,
+        } => {
+            let mut body =
+                serde_json::json!({"velocity_mm_s": velocity, "layer_um": layer, "queue": queue});
+            if let Some(t) = travel {
+                body["travel_mm"] = t.into();
+            }
+            if let Some(h) = blade_height {
+                body["blade_height_um"] = h.into();
+            }
+            ctl::recoat(&client, &body, !no_wait)
+        }
+        CtlCmd::Runs {
+            kind,
+            status,
+            limit,
+            cursor,
+        } => {
+            let mut q = format!("limit={limit}");
+            for (k, v) in [("kind", kind), ("status", status), ("cursor", cursor)] {
+                if let Some(v) = v {
+                    q += &format!("&{k}={v}");
+                }
+            }
+            ctl::runs(&client, &q)
+        }
+        CtlCmd::Trace { id, out } => ctl::trace(&client, id, &out),
+        CtlCmd::Stop => ctl::stop(&client),
+        CtlCmd::Calibrate { file } => ctl::calibrate(&client, file.as_deref()),
+        CtlCmd::Watch { .. } => unreachable!("handled above"),
+    }
 }
 
 #[derive(Subcommand)]
@@ -329,8 +450,27 @@ fn main() -> ExitCode {
             }
         };
     }
+    if let Cmd::Ctl {
+        url,
+        token,
+        command,
+    } = cli.command
+    {
+        return match ctl_cmd(&url, token, command) {
+            Ok(msg) => {
+                if !msg.is_empty() {
+                    println!("{msg}");
+                }
+                ExitCode::SUCCESS
+            }
+            Err((code, msg)) => {
+                eprintln!("recoater: {msg}");
+                ExitCode::from(code)
+            }
+        };
+    }
     let result = match cli.command {
-        Cmd::Positioner { .. } | Cmd::Force { .. } | Cmd::Token { .. } => {
+        Cmd::Positioner { .. } | Cmd::Force { .. } | Cmd::Token { .. } | Cmd::Ctl { .. } => {
             unreachable!("handled above")
         }
         Cmd::CheckConfig { file } => load(&file).map(|c| {
