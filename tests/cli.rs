@@ -180,3 +180,32 @@ fn a_run_cut_short_by_a_crash_is_interrupted_after_restart() {
     );
     assert_eq!(r.json::<Value>().unwrap()["id"], id + 1);
 }
+
+#[test]
+fn json_logs_are_one_object_per_line_and_name_the_closed_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("daemon.log");
+    let mut d =
+        Daemon::start_json_logged(&common::default_config(), &dir.path().join("data"), &log);
+    let id = start_slow_recoat(&d, 5.0);
+    d.signal("TERM");
+    assert!(d.wait_exit(Duration::from_secs(15)).success());
+    let text = std::fs::read_to_string(&log).unwrap();
+    let events: Vec<Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}")))
+        .collect();
+    assert!(events.len() >= 3, "{text}");
+    for e in &events {
+        assert!(e["timestamp"].is_string() && e["level"].is_string(), "{e}");
+        assert!(e["fields"]["message"].is_string(), "{e}");
+    }
+    let run_logged = events.iter().any(|e| {
+        e.to_string().contains(&format!("\"run\":{id}"))
+            || e["fields"]["message"]
+                .as_str()
+                .unwrap()
+                .contains(&id.to_string())
+    });
+    assert!(run_logged, "no event names run {id}: {text}");
+}

@@ -60,6 +60,21 @@ impl Daemon {
         )
     }
 
+    /// Starts with `--log-json` at `RUST_LOG=info`, the log going to `log`.
+    #[allow(dead_code)]
+    pub fn start_json_logged(config: &Path, data_dir: &Path, log: &Path) -> Self {
+        let f = std::fs::File::create(log).unwrap();
+        Self::spawn_with(
+            config,
+            data_dir,
+            5.0,
+            "model",
+            "info",
+            Stdio::from(f),
+            &["--log-json"],
+        )
+    }
+
     fn spawn(
         config: &Path,
         data_dir: &Path,
@@ -68,7 +83,28 @@ impl Daemon {
         log_level: &str,
         stderr: Stdio,
     ) -> Self {
+        Self::spawn_with(
+            config,
+            data_dir,
+            time_scale,
+            stepper,
+            log_level,
+            stderr,
+            &[],
+        )
+    }
+
+    fn spawn_with(
+        config: &Path,
+        data_dir: &Path,
+        time_scale: f64,
+        stepper: &str,
+        log_level: &str,
+        stderr: Stdio,
+        extra: &[&str],
+    ) -> Self {
         let mut child = Command::new(env!("CARGO_BIN_EXE_recoater"))
+            .args(extra)
             .args(["serve", "--config"])
             .arg(config)
             .args(["--port", "0", "--data-dir"])
