@@ -225,6 +225,10 @@ pub struct PlantSnapshot {
     pub layer_um: f64,
     /// Moves the axis has accepted (homing included).
     pub moves_accepted: u64,
+    /// Device time at which the axis last received a feedhold that put it
+    /// into hold, s; one received while already held changes nothing and
+    /// is not recorded.
+    pub last_feedhold_s: Option<f64>,
 }
 
 #[derive(Debug)]
@@ -238,9 +242,18 @@ struct Plant {
     max_v: f64,
     layer_um: f64,
     moves_accepted: u64,
+    last_feedhold_s: Option<f64>,
 }
 
 impl Plant {
+    /// A feedhold received at device time `now` (from any front end).
+    fn feedhold(&mut self, now: f64) {
+        if self.motion.status(now).2 != MachineState::Hold {
+            self.last_feedhold_s = Some(now);
+        }
+        self.motion.feedhold(now);
+    }
+
     fn apply_volts(&mut self, v: PiezoVolts, now: Duration) {
         self.left.apply_at(v.left_v, now.as_secs_f64());
         self.right.apply_at(v.right_v, now.as_secs_f64());
@@ -309,6 +322,7 @@ impl SimMachine {
             max_v: 0.0,
             layer_um: 0.0,
             moves_accepted: 0,
+            last_feedhold_s: None,
         };
         Self {
             shared: Shared {
@@ -382,6 +396,7 @@ impl SimMachine {
             blade_right_um: p.right.displacement_at(now),
             layer_um: p.layer_um,
             moves_accepted: p.moves_accepted,
+            last_feedhold_s: p.last_feedhold_s,
         }
     }
 }
@@ -422,7 +437,7 @@ impl Stepper for SimStepper {
 
     async fn feedhold(&mut self) -> Result<(), SimError> {
         let now = self.shared.now();
-        self.shared.plant().motion.feedhold(now);
+        self.shared.plant().feedhold(now);
         Ok(())
     }
 
@@ -455,7 +470,7 @@ impl Stepper for SimStepper {
     fn emergency_stop(&mut self) {
         let now = self.shared.now();
         let mut p = self.shared.plant();
-        p.motion.feedhold(now);
+        p.feedhold(now);
         p.motion.flush(now);
     }
 
@@ -621,5 +636,37 @@ impl Platform for SimPlatform {
         self.shared.clock.sleep(Duration::from_millis(200)).await;
         self.shared.plant().layer_um = layer_um;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test(start_paused = true)]
+    async fn the_probe_reports_when_the_axis_went_into_its_last_feedhold() {
+        let m = SimMachine::new(MachineSpec::default(), SimParams::default());
+        let clock = m.clock();
+        let mut axis = m.stepper();
+        assert_eq!(m.probe().last_feedhold_s, None);
+        axis.home().await.unwrap();
+        clock.sleep(Duration::from_secs(2)).await;
+        axis.move_to(300.0, 100.0).await.unwrap();
+        clock.sleep(Duration::from_millis(500)).await;
+        let t_hold = clock.now_s();
+        axis.feedhold().await.unwrap();
+        assert_eq!(m.probe().last_feedhold_s, Some(t_hold));
+        // A second feedhold while held changes nothing and is not recorded.
+        clock.sleep(Duration::from_millis(100)).await;
+        axis.feedhold().await.unwrap();
+        assert_eq!(m.probe().last_feedhold_s, Some(t_hold));
+        // After the queue is flushed the axis can be held again.
+        axis.flush_queue().await.unwrap();
+        axis.move_to(0.0, 100.0).await.unwrap();
+        clock.sleep(Duration::from_millis(200)).await;
+        let t_stop = clock.now_s();
+        axis.emergency_stop();
+        assert_eq!(m.probe().last_feedhold_s, Some(t_stop));
+        assert!(t_stop > t_hold);
     }
 }

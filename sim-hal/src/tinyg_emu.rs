@@ -364,7 +364,7 @@ impl Emu {
             self.stats.realtime.fetch_add(1, Ordering::Relaxed);
         }
         match b {
-            FEEDHOLD => self.machine.shared.plant().motion.feedhold(now),
+            FEEDHOLD => self.machine.shared.plant().feedhold(now),
             RESUME => self.machine.shared.plant().motion.resume(now),
             QUEUE_FLUSH => {
                 let mut p = self.machine.shared.plant();
