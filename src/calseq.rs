@@ -273,10 +273,18 @@ pub struct Session {
     #[serde(skip)]
     data_dir: PathBuf,
     #[serde(skip)]
+    log: ReadingsLog,
+}
+
+/// The readings file of a weight calibration (`CAL.csv` format), written
+/// as readings are taken: loaded rows relative to the latest unloaded
+/// reading, unloaded rows relative to the first one.
+#[derive(Debug, Clone)]
+pub struct ReadingsLog {
+    path: PathBuf,
+    name: String,
     first_zero: Option<[f64; 4]>,
-    #[serde(skip)]
     zero: Option<[f64; 4]>,
-    #[serde(skip)]
     t0_s: Option<f64>,
 }
 
@@ -305,12 +313,7 @@ impl Session {
         std::fs::create_dir(&dir)?;
         let seq_text = toml::to_string(&sequence).map_err(std::io::Error::other)?;
         std::fs::write(dir.join("sequence.toml"), seq_text)?;
-        let mut f = std::fs::File::options()
-            .write(true)
-            .create_new(true)
-            .open(dir.join("readings.csv"))?;
-        writeln!(f, "{CAL_HEADER}")?;
-        f.sync_all()?;
+        let log = ReadingsLog::create(data_dir, &format!("calibrations/{id}/readings.csv"))?;
         let plan = sequence.steps();
         let mut s = Self {
             id: id.clone(),
@@ -321,14 +324,12 @@ impl Session {
             prompt: None,
             current: None,
             readings: Vec::new(),
-            readings_file: format!("calibrations/{id}/readings.csv"),
+            readings_file: log.name.clone(),
             result: None,
             error: None,
             plan,
             data_dir: data_dir.to_path_buf(),
-            first_zero: None,
-            zero: None,
-            t0_s: None,
+            log,
         };
         s.show_step();
         Ok(s)
@@ -337,10 +338,6 @@ impl Session {
     fn show_step(&mut self) {
         self.current = self.plan.get(self.step).cloned();
         self.prompt = self.current.as_ref().map(|s| s.prompt.clone());
-    }
-
-    fn dir(&self) -> PathBuf {
-        self.data_dir.join("calibrations").join(&self.id)
     }
 
     /// True while readings can still be taken.
@@ -359,6 +356,92 @@ impl Session {
     /// I/O errors writing the readings; the session is then failed.
     pub fn record(&mut self, r: Reading) -> Result<(), String> {
         let step = self.current.clone().ok_or("the session has no open step")?;
+        if let Err(e) = self.log.append(&step, &r) {
+            return Err(self.fail(e));
+        }
+        self.readings.push((step, r));
+        self.step += 1;
+        self.show_step();
+        if self.step < self.plan.len() {
+            self.state = SessionState::WaitingForOperator;
+            return Ok(());
+        }
+        self.finish();
+        Ok(())
+    }
+
+    fn fail(&mut self, why: String) -> String {
+        self.state = SessionState::Failed;
+        self.prompt = None;
+        self.current = None;
+        self.error = Some(why.clone());
+        why
+    }
+
+    fn finish(&mut self) {
+        match self.log.fit_and_store(&self.data_dir) {
+            Ok(r) => {
+                self.result = Some(r);
+                self.state = SessionState::Completed;
+                self.prompt = None;
+            }
+            Err(e) => {
+                self.fail(e);
+            }
+        }
+    }
+
+    /// Marks the reading of the current step as failed.
+    pub fn reading_failed(&mut self, why: String) {
+        self.fail(format!("reading {} failed: {why}", self.step + 1));
+    }
+
+    /// Cancels the session; the readings taken stay on disk.
+    pub fn cancel(&mut self) {
+        self.state = SessionState::Cancelled;
+        self.prompt = None;
+        self.current = None;
+    }
+
+    /// Force of a step's weight, N.
+    pub fn force_n(step: &Step) -> f64 {
+        step.mass_g * 1e-3 * G
+    }
+}
+
+impl ReadingsLog {
+    /// Creates the readings file `name` (relative to `data_dir`, its
+    /// directory existing) with its header.
+    ///
+    /// # Errors
+    /// I/O errors; an existing file is never overwritten.
+    pub fn create(data_dir: &Path, name: &str) -> std::io::Result<Self> {
+        let path = data_dir.join(name);
+        let mut f = std::fs::File::options()
+            .write(true)
+            .create_new(true)
+            .open(&path)?;
+        writeln!(f, "{CAL_HEADER}")?;
+        f.sync_all()?;
+        Ok(Self {
+            path,
+            name: name.to_string(),
+            first_zero: None,
+            zero: None,
+            t0_s: None,
+        })
+    }
+
+    /// The file, relative to the data directory.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Appends the reading taken for `step` and syncs the file.
+    ///
+    /// # Errors
+    /// A message naming the file.
+    pub fn append(&mut self, step: &Step, r: &Reading) -> Result<(), String> {
         let t0 = *self.t0_s.get_or_insert(r.t_s);
         let rel = |zero: Option<[f64; 4]>| {
             let z = zero.unwrap_or(r.mean_uv);
@@ -382,84 +465,35 @@ impl Session {
             uv[2],
             uv[3]
         );
-        let path = self.dir().join("readings.csv");
-        let written = std::fs::File::options()
+        std::fs::File::options()
             .append(true)
-            .open(&path)
+            .open(&self.path)
             .and_then(|mut f| {
                 f.write_all(line.as_bytes())?;
                 f.sync_data()
-            });
-        if let Err(e) = written {
-            return Err(self.fail(format!("readings file {}: {e}", path.display())));
-        }
-        self.readings.push((step, r));
-        self.step += 1;
-        self.show_step();
-        if self.step < self.plan.len() {
-            self.state = SessionState::WaitingForOperator;
-            return Ok(());
-        }
-        self.finish();
-        Ok(())
-    }
-
-    fn fail(&mut self, why: String) -> String {
-        self.state = SessionState::Failed;
-        self.prompt = None;
-        self.current = None;
-        self.error = Some(why.clone());
-        why
+            })
+            .map_err(|e| format!("readings file {}: {e}", self.path.display()))
     }
 
     /// Fits the readings like `recoater force fit readings.csv` and stores
     /// the calibration as `calibrations/<calibration id>.json`.
-    fn finish(&mut self) {
-        let readings = self.dir().join("readings.csv");
-        let points = match crate::force::files::read_cal(&readings) {
-            Ok(p) => p,
-            Err(e) => {
-                self.fail(e.to_string());
-                return;
-            }
-        };
-        let cal = match Calibration::fit(&points, vec![self.readings_file.clone()]) {
-            Ok(c) => c,
-            Err(e) => {
-                self.fail(format!("the calibration was refused: {e}"));
-                return;
-            }
-        };
+    ///
+    /// # Errors
+    /// Why the fit was refused or the file not written; nothing is stored.
+    pub fn fit_and_store(&self, data_dir: &Path) -> Result<SessionResult, String> {
+        let points = crate::force::files::read_cal(&self.path).map_err(|e| e.to_string())?;
+        let cal = Calibration::fit(&points, vec![self.name.clone()])
+            .map_err(|e| format!("the calibration was refused: {e}"))?;
         let name = format!("calibrations/{}.json", cal.id);
-        let path = self.data_dir.join(&name);
-        if let Err(e) = crate::acquisition::write_json_atomic(&path, &cal) {
-            self.fail(format!("{}: {e}", path.display()));
-            return;
-        }
-        self.result = Some(SessionResult {
+        let path = data_dir.join(&name);
+        std::fs::create_dir_all(data_dir.join("calibrations"))
+            .and_then(|()| crate::acquisition::write_json_atomic(&path, &cal))
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(SessionResult {
             calibration_id: cal.id.clone(),
             calibration_file: name,
             calibration: cal,
-        });
-        self.state = SessionState::Completed;
-        self.prompt = None;
-    }
-
-    /// Marks the reading of the current step as failed.
-    pub fn reading_failed(&mut self, why: String) {
-        self.fail(format!("reading {} failed: {why}", self.step + 1));
-    }
-
-    /// Cancels the session; the readings taken stay on disk.
-    pub fn cancel(&mut self) {
-        self.state = SessionState::Cancelled;
-        self.prompt = None;
-        self.current = None;
-    }
-
-    /// Force of a step's weight, N.
-    pub fn force_n(step: &Step) -> f64 {
-        step.mass_g * 1e-3 * G
+        })
     }
 }
 
