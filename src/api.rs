@@ -109,6 +109,9 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/prints/{id}/{action}", post(prints::action))
         .route("/api/v1/runs/{id}", get(get_recoat))
         .route("/api/v1/runs/{id}/trace", get(get_trace))
+        .route("/api/v1/sequences", post(sequences::start))
+        .route("/api/v1/sequences/{id}", get(sequences::get_one))
+        .route("/api/v1/sequences/{id}/{action}", post(sequences::action))
         .route("/api/v1/stop", post(stop))
         .route("/api/v1/alarm/clear", post(clear_alarm))
         .route("/api/v1/blade", get(get_blade).put(put_blade))
@@ -676,6 +679,8 @@ mod stream {
     async fn serve(mut socket: WebSocket, s: AppState) {
         let mut status = s.device.watch();
         let mut samples = s.device.subscribe();
+        let mut sequences = s.jobs.watch_sequences();
+        sequences.mark_unchanged();
         let mut send_status = true;
         loop {
             if send_status {
@@ -693,6 +698,16 @@ mod stream {
                         return;
                     }
                     send_status = true;
+                }
+                changed = sequences.changed() => {
+                    if changed.is_err() {
+                        return;
+                    }
+                    let p = sequences.borrow_and_update().clone();
+                    let msg = json!({ "type": "sequence", "sequence": p }).to_string();
+                    if socket.send(Message::Text(msg.into())).await.is_err() {
+                        return;
+                    }
                 }
                 batch = samples.recv() => {
                     let Some(b) = batch else { return };
@@ -719,8 +734,8 @@ impl From<crate::jobs::JobError> for ApiError {
     fn from(e: crate::jobs::JobError) -> Self {
         use crate::jobs::JobError;
         let status = match e {
-            JobError::NotFound(_) => StatusCode::NOT_FOUND,
-            JobError::Conflict { .. } => StatusCode::CONFLICT,
+            JobError::NotFound(_) | JobError::NoSequence(_) => StatusCode::NOT_FOUND,
+            JobError::Conflict { .. } | JobError::SequenceConflict { .. } => StatusCode::CONFLICT,
             JobError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };
         Self::new(status, e.to_string())
@@ -814,6 +829,107 @@ mod prints {
             "pause" => s.jobs.pause(id)?,
             "resume" => s.jobs.resume(id)?,
             "cancel" => s.jobs.cancel(id).await?,
+            _ => return Err(ApiError::new(StatusCode::NOT_FOUND, "no such endpoint")),
+        };
+        Ok(Json(p))
+    }
+}
+
+/// Scripted sequences.
+mod sequences {
+    use super::*;
+    use crate::sequence::{Plan, Progress};
+
+    /// JSON body of `POST /api/v1/sequences` (a TOML body is the file itself).
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub(super) struct StartRequest {
+        /// A sequence file on the daemon's machine.
+        file: Option<std::path::PathBuf>,
+        /// The sequence itself, as TOML text.
+        sequence: Option<String>,
+    }
+
+    pub(super) async fn start(
+        State(s): State<AppState>,
+        headers: axum::http::HeaderMap,
+        body: axum::body::Bytes,
+    ) -> Result<Response, ApiError> {
+        let unprocessable = |m: String| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, m);
+        let content_type = headers
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_ascii_lowercase();
+        let plan = if content_type.starts_with("application/json") {
+            let req: StartRequest = serde_json::from_slice(&body).map_err(|e| {
+                ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    format!("invalid request body: {e}"),
+                )
+            })?;
+            match (req.file, req.sequence) {
+                (Some(f), None) => {
+                    Plan::load(&f, &s.config, s.max_level_um).map_err(unprocessable)?
+                }
+                (None, Some(text)) => Plan::parse(&text, &s.config, s.max_level_um)
+                    .map_err(|e| unprocessable(format!("sequence: {e}")))?,
+                _ => {
+                    return Err(unprocessable(
+                        "give exactly one of `file` (a path on the daemon's machine) or `sequence` (the TOML text)".into(),
+                    ));
+                }
+            }
+        } else if content_type.starts_with("application/toml")
+            || content_type.starts_with("text/plain")
+            || content_type.is_empty()
+        {
+            let text = std::str::from_utf8(&body).map_err(|e| {
+                ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    format!("the sequence is not UTF-8 text: {e}"),
+                )
+            })?;
+            Plan::parse(text, &s.config, s.max_level_um)
+                .map_err(|e| unprocessable(format!("sequence: {e}")))?
+        } else {
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                format!(
+                    "content type {content_type:?}: send the sequence file as application/toml (or text/plain), or JSON {{\"file\"|\"sequence\": …}}"
+                ),
+            ));
+        };
+        let p = s.jobs.enqueue_sequence(plan)?;
+        let location = format!("/api/v1/sequences/{}", p.id);
+        Ok((
+            StatusCode::ACCEPTED,
+            [(header::LOCATION, location)],
+            Json(p),
+        )
+            .into_response())
+    }
+
+    fn sequence_id(raw: &str) -> Result<u64, ApiError> {
+        raw.parse()
+            .map_err(|_| ApiError::not_found(format_args!("sequence {raw:?}")))
+    }
+
+    pub(super) async fn get_one(
+        State(s): State<AppState>,
+        Path(raw): Path<String>,
+    ) -> Result<Json<Progress>, ApiError> {
+        Ok(Json(s.jobs.sequence(sequence_id(&raw)?)?))
+    }
+
+    pub(super) async fn action(
+        State(s): State<AppState>,
+        Path((raw, action)): Path<(String, String)>,
+    ) -> Result<Json<Progress>, ApiError> {
+        let id = sequence_id(&raw)?;
+        let p = match action.as_str() {
+            "confirm" => s.jobs.confirm_sequence(id)?,
+            "cancel" => s.jobs.cancel_sequence(id).await?,
             _ => return Err(ApiError::new(StatusCode::NOT_FOUND, "no such endpoint")),
         };
         Ok(Json(p))

@@ -86,7 +86,7 @@ pub struct Sequence {
 }
 
 /// One prompt of a sequence.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Step {
     /// Loading direction.
     pub axis: Axis,

@@ -283,6 +283,90 @@ pub fn calibrate(c: &Client, file: Option<&Path>) -> Result<String, Failure> {
     }
 }
 
+/// `ctl sequence`: queues a sequence file, prints each step as it ends,
+/// asks at each prompt on this terminal (Enter confirms, `q` cancels) and
+/// returns when the sequence has ended.
+///
+/// # Errors
+/// The file cannot be read, the daemon refused it, or the sequence did not
+/// complete (exit 1).
+pub fn sequence(c: &Client, file: &Path) -> Result<String, Failure> {
+    let text =
+        std::fs::read_to_string(file).map_err(|e| (1, format!("{}: {e}", file.display())))?;
+    let p = c.post("/api/v1/sequences", &json!({ "sequence": text }))?;
+    let id = p["id"]
+        .as_u64()
+        .ok_or((2, "the daemon sent no id".to_string()))?;
+    let steps = p["steps"].as_u64().unwrap_or(0);
+    eprintln!(
+        "sequence {id} ({}) queued: {steps} steps",
+        p["name"].as_str().unwrap_or("")
+    );
+    let path = format!("/api/v1/sequences/{id}");
+    let stdin = std::io::stdin();
+    let mut shown = 0;
+    loop {
+        let p = c.get(&path)?;
+        let log = p["log"].as_array().cloned().unwrap_or_default();
+        for s in log.iter().skip(shown) {
+            let run = s["run"]
+                .as_u64()
+                .map(|r| format!(" (run {r})"))
+                .unwrap_or_default();
+            eprintln!(
+                "[{}/{steps}] {}: {}{run}",
+                s["step"],
+                s["action"].as_str().unwrap_or(""),
+                s["outcome"].as_str().unwrap_or("")
+            );
+        }
+        shown = log.len();
+        match p["state"].as_str().unwrap_or("") {
+            "completed" => {
+                let mut out = format!("sequence {id} completed");
+                if let Some(cal) = p["calibration_file"].as_str() {
+                    out += &format!(
+                        "; calibration stored as {cal} (name it in calibration.file to use it)"
+                    );
+                }
+                if let Some(m) = p["positioner_model_file"].as_str() {
+                    out += &format!("; positioner model {m}");
+                }
+                return Ok(out);
+            }
+            "failed" | "aborted" | "interrupted" => {
+                return Err((
+                    1,
+                    format!(
+                        "sequence {id} {}: {}",
+                        p["state"].as_str().unwrap_or(""),
+                        p["error"].as_str().unwrap_or("")
+                    ),
+                ));
+            }
+            "waiting_for_operator" => {
+                eprint!(
+                    "[{}/{steps}] {} [Enter = done, q = cancel] ",
+                    p["step"].as_u64().unwrap_or(0) + 1,
+                    p["prompt"].as_str().unwrap_or("")
+                );
+                let mut line = String::new();
+                let n = stdin
+                    .lock()
+                    .read_line(&mut line)
+                    .map_err(|e| (2, e.to_string()))?;
+                let action = if n == 0 || line.trim() == "q" {
+                    "cancel"
+                } else {
+                    "confirm"
+                };
+                c.post(&format!("{path}/{action}"), &json!({}))?;
+            }
+            _ => std::thread::sleep(std::time::Duration::from_millis(200)),
+        }
+    }
+}
+
 /// `ctl watch`: prints the live stream (status changes and a line per
 /// sample batch) until interrupted or `limit` messages.
 ///

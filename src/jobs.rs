@@ -17,9 +17,12 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use tokio::sync::Notify;
 
+use tokio::sync::watch;
+
 use crate::device::{DeviceHandle, StartError};
 use crate::recoat::RecoatParams;
 use crate::runs::{RunRecord, RunState, RunStore, now_rfc3339};
+use crate::sequence::{Control, Phase, Plan, Progress, Runner};
 
 /// Where a print stands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -116,22 +119,40 @@ pub enum JobError {
         /// What would be needed.
         what: String,
     },
+    /// No such sequence.
+    #[error("sequence {0} not found")]
+    NoSequence(u64),
+    /// The request does not fit the sequence's state.
+    #[error("sequence {id} is {state}: {what}")]
+    SequenceConflict {
+        /// The sequence.
+        id: u64,
+        /// Its state.
+        state: String,
+        /// What would be needed.
+        what: String,
+    },
     /// The store failed; nothing changed.
     #[error("{0}")]
     Store(String),
 }
 
 /// A job in the queue.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 enum Job {
     Recoat { run: u64, params: RecoatParams },
     Print { id: u64 },
+    Sequence { run: u64, plan: Arc<Plan> },
 }
 
 #[derive(Default)]
 struct Inner {
     queue: VecDeque<Job>,
     active: Option<Job>,
+    /// The control of the sequence being carried out.
+    sequence: Option<(u64, Arc<Control>)>,
+    /// Set at shutdown: no job starts any more.
+    closed: bool,
 }
 
 /// The job queue; cheap to clone.
@@ -141,6 +162,8 @@ pub struct Jobs {
     notify: Arc<Notify>,
     runs: Arc<RunStore>,
     device: DeviceHandle,
+    time_scale: f64,
+    progress: Arc<watch::Sender<Option<Progress>>>,
 }
 
 fn store_err(e: crate::runs::StoreError) -> JobError {
@@ -149,15 +172,22 @@ fn store_err(e: crate::runs::StoreError) -> JobError {
 
 impl Jobs {
     /// Starts the runner. Prints a crash left active become `interrupted`.
+    /// `time_scale` is device seconds per wall second (for sequence waits).
     ///
     /// # Errors
     /// The store could not be read or written.
-    pub fn start(runs: Arc<RunStore>, device: DeviceHandle) -> Result<Self, JobError> {
+    pub fn start(
+        runs: Arc<RunStore>,
+        device: DeviceHandle,
+        time_scale: f64,
+    ) -> Result<Self, JobError> {
         let jobs = Self {
             inner: Arc::default(),
             notify: Arc::new(Notify::new()),
             runs,
             device,
+            time_scale,
+            progress: Arc::new(watch::channel(None).0),
         };
         let stale: Vec<PrintRecord> = jobs.runs.prints(None, usize::MAX >> 1).map_err(store_err)?;
         for mut p in stale.into_iter().filter(|p| !p.state.is_final()) {
@@ -210,6 +240,7 @@ impl Jobs {
                 Ok(p) => format!("print {id} is {}", p.state.name()),
                 Err(_) => format!("print {id}"),
             },
+            Job::Sequence { run, plan } => format!("sequence {run} ({})", plan.name),
         };
         if let Some(j) = &inner.active {
             return Some(describe(j));
@@ -380,17 +411,87 @@ impl Jobs {
         let dropped: Vec<Job> = {
             let mut inner = self.lock();
             let mut all: Vec<Job> = inner.queue.drain(..).collect();
-            all.extend(inner.active);
+            // The sequence being carried out is cancelled and closed by its
+            // runner, which logs the step the stop interrupted.
+            all.extend(
+                inner
+                    .active
+                    .clone()
+                    .filter(|j| !matches!(j, Job::Sequence { .. })),
+            );
+            if let Some((_, c)) = &inner.sequence {
+                c.cancel("stopped by the operator");
+            }
             all
         };
+        self.close_jobs(dropped, "stopped by the operator");
+        self.device.stop().await
+    }
+
+    /// Closes the jobs at shutdown, before the device task goes to the
+    /// safe state: nothing new starts, queued runs and sequences end
+    /// `aborted`, active prints `interrupted`, and the sequence being
+    /// carried out is cancelled (see [`Jobs::finish_shutdown`]). The run
+    /// the device task is carrying out is closed by the device task itself.
+    pub fn shutdown(&self) {
+        let dropped: Vec<Job> = {
+            let mut inner = self.lock();
+            inner.closed = true;
+            let mut all: Vec<Job> = inner.queue.drain(..).collect();
+            all.extend(
+                inner
+                    .active
+                    .clone()
+                    .filter(|j| !matches!(j, Job::Sequence { .. })),
+            );
+            if let Some((_, c)) = &inner.sequence {
+                c.cancel("the daemon shut down");
+            }
+            all
+        };
+        for j in &dropped {
+            if let Job::Print { id } = j {
+                let _ = self.change(*id, |p| {
+                    if !p.state.is_final() {
+                        p.state = PrintState::Interrupted;
+                        p.finished_at = Some(now_rfc3339());
+                        p.message = Some("the daemon shut down while this print was active".into());
+                    }
+                    Ok(())
+                });
+            }
+        }
+        self.close_jobs(dropped, "the daemon shut down");
+        self.notify.notify_one();
+    }
+
+    /// After the device task has ended: gives the sequence that was being
+    /// carried out a moment to log its last step, then closes it `aborted`
+    /// if it has not closed itself.
+    pub async fn finish_shutdown(&self) {
+        let active = self.lock().sequence.as_ref().map(|(run, _)| *run);
+        let Some(run) = active else { return };
+        for _ in 0..100 {
+            if self.runs.get(run).is_none_or(|r| r.state.is_final()) {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        self.close_sequence(run, "the daemon shut down");
+    }
+
+    /// Marks dropped jobs' queued runs and sequences `aborted` and asks
+    /// active prints to end.
+    fn close_jobs(&self, dropped: Vec<Job>, why: &str) {
         for j in dropped {
             match j {
+                Job::Sequence { run, .. } => self.close_sequence(run, why),
                 Job::Recoat { run, .. } => {
                     let _ = self.runs.update(run, |r| {
                         if r.state == RunState::Queued {
                             r.state = RunState::Aborted;
                             r.finished_at = Some(now_rfc3339());
-                            r.message = Some("stopped by the operator before it started".into());
+                            r.message = Some(format!("{why} before it started"));
                         }
                     });
                 }
@@ -404,24 +505,28 @@ impl Jobs {
                         } else {
                             p.state = PrintState::Cancelled;
                         }
-                        p.message = Some(format!(
-                            "stopped by the operator after {} of {} layers",
-                            p.next_layer, p.layers
-                        ));
+                        if p.message.is_none() {
+                            p.message = Some(format!(
+                                "{why} after {} of {} layers",
+                                p.next_layer, p.layers
+                            ));
+                        }
                         Ok(())
                     });
                 }
             }
         }
-        self.device.stop().await
     }
 
     async fn runner(self) {
         loop {
             let job = {
                 let mut inner = self.lock();
+                if inner.closed {
+                    return;
+                }
                 inner.active = inner.queue.pop_front();
-                inner.active
+                inner.active.clone()
             };
             match job {
                 None => self.notify.notified().await,
@@ -429,6 +534,7 @@ impl Jobs {
                     self.run_one(run, params).await;
                 }
                 Some(Job::Print { id }) => self.run_print(id).await,
+                Some(Job::Sequence { run, plan }) => self.run_sequence(run, &plan).await,
             }
             self.lock().active = None;
         }
@@ -451,16 +557,195 @@ impl Jobs {
     }
 
     async fn wait_final(&self, run: u64) -> RunRecord {
-        let mut status = self.device.watch();
-        loop {
-            if let Some(r) = self.runs.get(run).filter(|r| r.state.is_final()) {
-                return r;
+        wait_final(&self.runs, &self.device, run).await
+    }
+
+    async fn run_sequence(&self, run: u64, plan: &Plan) {
+        let control = Arc::new(Control::default());
+        {
+            let mut inner = self.lock();
+            if inner.closed {
+                return;
             }
-            tokio::select! {
-                _ = status.changed() => {}
-                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+            inner.sequence = Some((run, Arc::clone(&control)));
+        }
+        let runner = Runner {
+            device: &self.device,
+            runs: &self.runs,
+            control: &control,
+            time_scale: self.time_scale,
+            publish: &self.progress,
+        };
+        runner.run(run, plan).await;
+        self.lock().sequence = None;
+    }
+
+    /// Queues a checked sequence; it runs after the jobs before it.
+    ///
+    /// # Errors
+    /// A store error; nothing is queued then.
+    pub fn enqueue_sequence(&self, plan: Plan) -> Result<Progress, JobError> {
+        let mut progress = None;
+        let rec = self
+            .runs
+            .create_kind("sequence", None, |r| {
+                let p = Progress::queued(r.id, &plan);
+                r.result = Some(serde_json::to_value(&p).expect("progress serializes"));
+                progress = Some(p);
+            })
+            .map_err(store_err)?;
+        self.lock().queue.push_back(Job::Sequence {
+            run: rec.id,
+            plan: Arc::new(plan),
+        });
+        self.notify.notify_one();
+        Ok(progress.expect("set when created"))
+    }
+
+    /// A sequence's progress, as stored.
+    ///
+    /// # Errors
+    /// [`JobError::NoSequence`], or a store error.
+    pub fn sequence(&self, id: u64) -> Result<Progress, JobError> {
+        let r = self
+            .runs
+            .get(id)
+            .filter(|r| r.kind == "sequence")
+            .ok_or(JobError::NoSequence(id))?;
+        let mut p: Progress = r
+            .result
+            .clone()
+            .and_then(|v| serde_json::from_value(v).ok())
+            .ok_or_else(|| JobError::Store(format!("sequence {id}: progress unreadable")))?;
+        // The run's own state is the authority once it is final (a crash
+        // marks it `interrupted` without touching the progress).
+        if r.state.is_final() && !p.state.is_final() {
+            p.state = match r.state {
+                RunState::Completed => Phase::Completed,
+                RunState::Aborted => Phase::Aborted,
+                RunState::Interrupted => Phase::Interrupted,
+                _ => Phase::Failed,
+            };
+            p.prompt = None;
+            p.current = None;
+            if p.error.is_none() {
+                p.error.clone_from(&r.message);
             }
         }
+        Ok(p)
+    }
+
+    fn sequence_conflict(&self, id: u64, what: &str) -> JobError {
+        match self.sequence(id) {
+            Ok(p) => JobError::SequenceConflict {
+                id,
+                state: serde_json::to_value(p.state)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_string))
+                    .unwrap_or_default(),
+                what: what.into(),
+            },
+            Err(e) => e,
+        }
+    }
+
+    /// Confirms the prompt sequence `id` waits at.
+    ///
+    /// # Errors
+    /// [`JobError::NoSequence`], or a conflict if it is not waiting.
+    pub fn confirm_sequence(&self, id: u64) -> Result<Progress, JobError> {
+        let control = self
+            .lock()
+            .sequence
+            .as_ref()
+            .filter(|(run, _)| *run == id)
+            .map(|(_, c)| Arc::clone(c));
+        // Stored at once, so that nobody reads the prompt as still waiting.
+        let store = || {
+            let _ = self.runs.update(id, |r| {
+                if let Some(p) = r.result.as_mut() {
+                    if p["state"] == serde_json::json!(Phase::WaitingForOperator) {
+                        p["state"] = serde_json::json!(Phase::Running);
+                        p["prompt"] = serde_json::Value::Null;
+                        p["weight"] = serde_json::Value::Null;
+                    }
+                }
+            });
+        };
+        match control {
+            Some(c) if c.confirm(store) => self.sequence(id),
+            _ => Err(self.sequence_conflict(id, "it is not waiting for a confirmation")),
+        }
+    }
+
+    /// Cancels sequence `id`: a queued one never starts; a running one
+    /// stops (the machine is stopped if a step is moving it).
+    ///
+    /// # Errors
+    /// [`JobError::NoSequence`], or a conflict if it has ended.
+    pub async fn cancel_sequence(&self, id: u64) -> Result<Progress, JobError> {
+        let (queued, control) = {
+            let mut inner = self.lock();
+            let before = inner.queue.len();
+            inner
+                .queue
+                .retain(|j| !matches!(j, Job::Sequence { run, .. } if *run == id));
+            let queued = inner.queue.len() < before;
+            let control = inner
+                .sequence
+                .as_ref()
+                .filter(|(run, _)| *run == id)
+                .map(|(_, c)| Arc::clone(c));
+            (queued, control)
+        };
+        if queued {
+            self.close_sequence(id, "cancelled by the operator");
+            return self.sequence(id);
+        }
+        let Some(c) = control else {
+            return Err(self.sequence_conflict(id, "it is not queued or running"));
+        };
+        c.cancel("cancelled by the operator");
+        // A step that moves the machine or reads it ends only when the
+        // device task is interrupted.
+        let busy = self.device.status().state != crate::device::DaemonState::Idle;
+        if busy {
+            self.device
+                .stop()
+                .await
+                .map_err(|e| JobError::Store(e.to_string()))?;
+        }
+        // The runner closes the run at once; wait for it briefly.
+        for _ in 0..100 {
+            let p = self.sequence(id)?;
+            if p.state.is_final() {
+                return Ok(p);
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        self.sequence(id)
+    }
+
+    /// Marks sequence run `run` `aborted` unless it has ended.
+    fn close_sequence(&self, run: u64, why: &str) {
+        let _ = self.runs.update(run, |r| {
+            if !r.state.is_final() {
+                r.state = RunState::Aborted;
+                r.finished_at = Some(now_rfc3339());
+                r.message = Some(why.to_string());
+                if let Some(p) = r.result.as_mut() {
+                    p["state"] = serde_json::json!(Phase::Aborted);
+                    p["error"] = serde_json::json!(why);
+                    p["prompt"] = serde_json::Value::Null;
+                    p["current"] = serde_json::Value::Null;
+                }
+            }
+        });
+    }
+
+    /// Progress of the sequence being carried out, for the live stream.
+    pub fn watch_sequences(&self) -> watch::Receiver<Option<Progress>> {
+        self.progress.subscribe()
     }
 
     async fn run_print(&self, id: u64) {
@@ -573,5 +858,19 @@ impl Jobs {
             }
             Ok(())
         });
+    }
+}
+
+/// Waits until run `run` is final and returns it.
+pub(crate) async fn wait_final(runs: &RunStore, device: &DeviceHandle, run: u64) -> RunRecord {
+    let mut status = device.watch();
+    loop {
+        if let Some(r) = runs.get(run).filter(|r| r.state.is_final()) {
+            return r;
+        }
+        tokio::select! {
+            _ = status.changed() => {}
+            _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+        }
     }
 }

@@ -17,6 +17,7 @@ pub mod plot;
 pub mod positioner;
 pub mod recoat;
 pub mod runs;
+pub mod sequence;
 pub mod trace;
 
 use std::future::Future;
@@ -129,10 +130,14 @@ pub async fn serve(
             ));
         }
     };
-    let jobs = jobs::Jobs::start(Arc::clone(&runs), device.clone())
+    let time_scale = match config.machine.backend {
+        Backend::Sim => config.sim.time_scale,
+        Backend::Hardware => 1.0,
+    };
+    let jobs = jobs::Jobs::start(Arc::clone(&runs), device.clone(), time_scale)
         .map_err(|e| ServeError::Backend(format!("job queue: {e}")))?;
     let state = api::AppState {
-        jobs,
+        jobs: jobs.clone(),
         calibration: Arc::default(),
         sim,
         device: device.clone(),
@@ -151,8 +156,11 @@ pub async fn serve(
     let outcome = tokio::select! {
         _ = shutdown => {
             tracing::info!("shutting down: outputs to the safe state");
+            jobs.shutdown();
             device.shutdown().await;
-            match tokio::time::timeout(SHUTDOWN_GRACE, &mut device_task).await {
+            let ended = tokio::time::timeout(SHUTDOWN_GRACE, &mut device_task).await;
+            jobs.finish_shutdown().await;
+            match ended {
                 Ok(Ok(())) => Ok(()),
                 Ok(Err(e)) => Err(ServeError::DeviceTask(e.to_string())),
                 Err(_) => Err(ServeError::DeviceTask("no safe state within the grace period".into())),

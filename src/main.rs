@@ -131,6 +131,11 @@ enum CtlCmd {
         /// A sequence file (default: the daemon's `calibration.sequence_file`).
         file: Option<PathBuf>,
     },
+    /// Run a sequence file on the daemon, with its prompts on this terminal.
+    Sequence {
+        /// The sequence file (TOML; see config/sequences/).
+        file: PathBuf,
+    },
     /// Print the live stream.
     Watch {
         /// Stop after this many messages.
@@ -182,6 +187,7 @@ fn ctl_cmd(url: &str, token: Option<String>, c: CtlCmd) -> Result<String, (u8, S
         CtlCmd::Trace { id, out } => ctl::trace(&client, id, &out),
         CtlCmd::Stop => ctl::stop(&client),
         CtlCmd::Calibrate { file } => ctl::calibrate(&client, file.as_deref()),
+        CtlCmd::Sequence { file } => ctl::sequence(&client, &file),
         CtlCmd::Watch { .. } => unreachable!("handled above"),
     }
 }

@@ -75,6 +75,9 @@ pub struct RunRecord {
     /// Layer index within the print, from 0.
     #[serde(default)]
     pub layer: Option<u32>,
+    /// The sequence this run is a step of.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sequence_id: Option<u64>,
     /// When it was accepted (RFC 3339, UTC).
     pub created_at: String,
     /// When it started.
@@ -426,6 +429,7 @@ impl RunStore {
             params,
             print_id: None,
             layer: None,
+            sequence_id: None,
             created_at: now_rfc3339(),
             started_at: None,
             finished_at: None,

@@ -190,6 +190,35 @@ fn bad_input_always_gets_a_4xx_with_a_message_and_nothing_moves() {
             body.into(),
         );
     }
+    // Scripted sequences: JSON wrappers and TOML bodies.
+    for (ctype, body) in [
+        ("application/json", "{\"sequence\": 5}"),
+        ("application/json", "{\"file\": \"/etc/passwd\"}"),
+        ("application/json", "{\"file\": \"a\", \"sequence\": \"b\"}"),
+        ("application/json", "{}"),
+        ("application/json", "{\"seq"),
+        ("application/toml", "name = 'x'"),
+        ("application/toml", "name = 'x'\n[[step]]\ndo = 'warp'"),
+        (
+            "application/toml",
+            "name = 'x'\n[[step]]\ndo = 'recoat'\nvelocity_mm_s = 1e308\nlayer_um = 50",
+        ),
+        (
+            "application/toml",
+            "name = 'x'\n[[step]]\ndo = 'home'\n[[step]]\ndo = 'wait'\nseconds = nan",
+        ),
+        ("text/plain", "\u{0}\u{1}[[["),
+        ("image/png", "name = 'x'\n[[step]]\ndo = 'home'"),
+    ] {
+        check(&seq, "/api/v1/sequences", ctype, body.into());
+    }
+    check(
+        &seq,
+        "/api/v1/sequences",
+        "application/toml",
+        vec![0xff, 0xfe, 0x00],
+    );
+    huge_body(&d, &seq, "/api/v1/sequences");
     for q in [
         "limit=abc",
         "limit=1e9",

@@ -113,3 +113,53 @@ fn an_unreachable_daemon_is_exit_code_2() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("cannot reach the daemon"));
 }
+
+#[test]
+fn ctl_sequence_follows_the_steps_and_asks_at_prompts() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = Daemon::start(dir.path(), 5.0);
+    let file = dir.path().join("seq.toml");
+    std::fs::write(
+        &file,
+        "name = 'two speeds'\n\
+         [[step]]\ndo = 'home'\n\
+         [[step]]\ndo = 'prompt'\nmessage = 'Level the bed'\n\
+         [[step]]\ndo = 'recoat'\nvelocity_mm_s = 150\nlayer_um = 50\ntravel_mm = 60\n\
+         [[step]]\ndo = 'wait'\nseconds = 0.5\n\
+         [[step]]\ndo = 'recoat'\nvelocity_mm_s = 100\nlayer_um = 50\ntravel_mm = 60\n",
+    )
+    .unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .args(["ctl", "--url", &d.url(""), "sequence"])
+        .arg(&file)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child.stdin.take().unwrap().write_all(b"\n").unwrap();
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("Level the bed"), "{t}");
+    assert!(t.contains("[5/5] recoat at 100 mm/s"), "{t}");
+    assert!(t.contains("sequence 1 completed"), "{t}");
+    let runs = d.get_json("/api/v1/runs?kind=recoat")["runs"].clone();
+    assert_eq!(runs.as_array().unwrap().len(), 2);
+    assert!(
+        runs.as_array()
+            .unwrap()
+            .iter()
+            .all(|r| r["sequence_id"] == 1 && r["state"] == "completed")
+    );
+
+    // A bad file is refused with its step; no run is made.
+    std::fs::write(&file, "name = 'x'\n[[step]]\ndo = 'wait'\nseconds = -3\n").unwrap();
+    let o = ctl(&d, &["sequence", file.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(text(&o).contains("step 1: seconds = -3"), "{}", text(&o));
+    assert_eq!(
+        d.get_json("/api/v1/runs")["runs"].as_array().unwrap().len(),
+        3
+    );
+}

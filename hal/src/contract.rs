@@ -107,8 +107,16 @@ pub async fn stepper_feedhold_and_flush_stop_motion<S: Stepper>(mut f: Fixture<S
     s.move_to(target, 50.0).await.unwrap();
     f.clock.sleep(Duration::from_millis(500)).await;
     s.feedhold().await.unwrap();
-    f.clock.sleep(Duration::from_millis(500)).await;
-    let held = s.status().await.unwrap();
+    // A controller reports the hold once it has decelerated, at its next
+    // status report: allow up to 5 s (a loaded machine delays reports).
+    let mut held = s.status().await.unwrap();
+    for _ in 0..50 {
+        if held.state == stepper::MachineState::Hold && held.velocity_mm_s.abs() < 1e-6 {
+            break;
+        }
+        f.clock.sleep(Duration::from_millis(100)).await;
+        held = s.status().await.unwrap();
+    }
     assert_eq!(held.state, stepper::MachineState::Hold, "{held:?}");
     assert!(held.velocity_mm_s.abs() < 1e-6, "stopped in hold: {held:?}");
     assert!(
