@@ -438,6 +438,34 @@ async fn list_bench(quick: bool) {
             format!("limit=100&cursor={middle}"),
         ),
         (
+            "kind=recoat".into(),
+            RunQuery {
+                kind: Some("recoat".into()),
+                limit: 100,
+                ..RunQuery::default()
+            },
+            "limit=100&kind=recoat".into(),
+        ),
+        (
+            format!("kind=recoat, middle page (cursor {middle})"),
+            RunQuery {
+                kind: Some("recoat".into()),
+                before_id: Some(middle),
+                limit: 100,
+                ..RunQuery::default()
+            },
+            format!("limit=100&kind=recoat&cursor={middle}"),
+        ),
+        (
+            "status=completed".into(),
+            RunQuery {
+                state: Some(RunState::Completed),
+                limit: 100,
+                ..RunQuery::default()
+            },
+            "limit=100&status=completed".into(),
+        ),
+        (
             "kind=recoat&status=collision".into(),
             RunQuery {
                 kind: Some("recoat".into()),
@@ -474,6 +502,15 @@ async fn list_bench(quick: bool) {
                 ..RunQuery::default()
             },
             format!("limit=100&since={today}"),
+        ),
+        (
+            "since=2999-01-01 (none match)".into(),
+            RunQuery {
+                since: Some("2999-01-01T00:00:00.000Z".into()),
+                limit: 100,
+                ..RunQuery::default()
+            },
+            "limit=100&since=2999-01-01".into(),
         ),
     ];
     machine_line("before timing");
