@@ -200,6 +200,10 @@ const MIGRATIONS: &[&str] = &[
         created_at TEXT NOT NULL,
         record TEXT NOT NULL
     );",
+    // 3: listing by kind alone walks the runs of that kind newest first;
+    // with only (kind, state, id) SQLite sorted every run of the kind to
+    // return a page (issue #7: 4 ms for 7,000 recoats, growing with them).
+    "CREATE INDEX runs_kind ON runs (kind, id);",
 ];
 
 /// Filters of a run listing.
@@ -595,27 +599,8 @@ impl RunStore {
     /// # Errors
     /// Database errors or an unreadable record.
     pub fn list(&self, q: &RunQuery) -> Result<Vec<RunRecord>, StoreError> {
+        let (sql, args) = list_sql(q);
         let db = self.lock();
-        let mut sql = String::from("SELECT id, record FROM runs WHERE 1 = 1");
-        let mut args: Vec<rusqlite::types::Value> = Vec::new();
-        if let Some(k) = &q.kind {
-            args.push(k.clone().into());
-            sql += &format!(" AND kind = ?{}", args.len());
-        }
-        if let Some(s) = q.state {
-            args.push(state_name(s).into());
-            sql += &format!(" AND state = ?{}", args.len());
-        }
-        if let Some(t) = &q.since {
-            args.push(t.clone().into());
-            sql += &format!(" AND created_at >= ?{}", args.len());
-        }
-        if let Some(c) = q.before_id {
-            args.push((c.min(i64::MAX as u64) as i64).into());
-            sql += &format!(" AND id < ?{}", args.len());
-        }
-        args.push((q.limit.min(i64::MAX as usize) as i64).into());
-        sql += &format!(" ORDER BY id DESC LIMIT ?{}", args.len());
         let mut stmt = db.prepare_cached(&sql).map_err(|e| self.db_err(e))?;
         let rows = stmt
             .query_map(rusqlite::params_from_iter(args), |r| {
@@ -627,6 +612,31 @@ impl RunStore {
             .map(|(id, j)| self.parse(id as u64, &j))
             .collect()
     }
+}
+
+/// The statement of a run listing and its arguments.
+fn list_sql(q: &RunQuery) -> (String, Vec<rusqlite::types::Value>) {
+    let mut sql = String::from("SELECT id, record FROM runs WHERE 1 = 1");
+    let mut args: Vec<rusqlite::types::Value> = Vec::new();
+    if let Some(k) = &q.kind {
+        args.push(k.clone().into());
+        sql += &format!(" AND kind = ?{}", args.len());
+    }
+    if let Some(s) = q.state {
+        args.push(state_name(s).into());
+        sql += &format!(" AND state = ?{}", args.len());
+    }
+    if let Some(t) = &q.since {
+        args.push(t.clone().into());
+        sql += &format!(" AND created_at >= ?{}", args.len());
+    }
+    if let Some(c) = q.before_id {
+        args.push((c.min(i64::MAX as u64) as i64).into());
+        sql += &format!(" AND id < ?{}", args.len());
+    }
+    args.push((q.limit.min(i64::MAX as usize) as i64).into());
+    sql += &format!(" ORDER BY id DESC LIMIT ?{}", args.len());
+    (sql, args)
 }
 
 #[cfg(test)]
@@ -703,6 +713,74 @@ mod tests {
         drop(c);
         let e = RunStore::open(dir.path()).err().unwrap().to_string();
         assert!(e.contains("schema version 99"), "{e}");
+    }
+
+    /// Issue #7: a page costs the same whatever the history's length.
+    #[test]
+    fn every_listing_walks_an_index_newest_first_without_sorting() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = RunStore::open(dir.path()).unwrap();
+        let db = s.lock();
+        let kinds = [None, Some("recoat".to_string())];
+        let states = [None, Some(RunState::Completed)];
+        let cursors = [None, Some(5001)];
+        for kind in &kinds {
+            for state in states {
+                for before_id in cursors {
+                    let q = RunQuery {
+                        kind: kind.clone(),
+                        state,
+                        before_id,
+                        limit: 100,
+                        ..RunQuery::default()
+                    };
+                    let (sql, args) = list_sql(&q);
+                    let mut stmt = db.prepare(&format!("EXPLAIN QUERY PLAN {sql}")).unwrap();
+                    let plan: Vec<String> = stmt
+                        .query_map(rusqlite::params_from_iter(args), |r| r.get(3))
+                        .unwrap()
+                        .collect::<Result<_, _>>()
+                        .unwrap();
+                    assert!(
+                        !plan.iter().any(|p| p.contains("TEMP B-TREE")),
+                        "{q:?}: {plan:?}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_database_of_version_2_gains_the_kind_index_and_keeps_its_runs() {
+        let dir = tempfile::tempdir().unwrap();
+        let index_count = |c: &Connection| -> i64 {
+            c.query_row(
+                "SELECT COUNT(*) FROM sqlite_master WHERE type = 'index' AND name = 'runs_kind'",
+                [],
+                |r| r.get(0),
+            )
+            .unwrap()
+        };
+        {
+            let s = RunStore::open(dir.path()).unwrap();
+            let r = s.create(params()).unwrap();
+            s.update(r.id, |r| r.state = RunState::Completed).unwrap();
+        }
+        {
+            // As version 2 left it.
+            let c = Connection::open(dir.path().join("recoater.db")).unwrap();
+            c.execute_batch("DROP INDEX runs_kind").unwrap();
+            c.pragma_update(None, "user_version", 2).unwrap();
+            assert_eq!(index_count(&c), 0);
+        }
+        let s = RunStore::open(dir.path()).unwrap();
+        let db = s.lock();
+        let version: u32 = db
+            .pragma_query_value(None, "user_version", |r| r.get(0))
+            .unwrap();
+        assert_eq!((version, index_count(&db)), (3, 1));
+        drop(db);
+        assert_eq!(s.get(1).unwrap().state, RunState::Completed);
     }
 
     #[test]
