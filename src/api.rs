@@ -7,7 +7,6 @@ use axum::extract::rejection::JsonRejection;
 use axum::extract::{Path, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde_json::json;
 
@@ -94,43 +93,89 @@ impl From<StartError> for ApiError {
     }
 }
 
+/// The OpenAPI document's frame; the paths come from the handlers.
+#[derive(utoipa::OpenApi)]
+#[openapi(
+    info(
+        title = "recoater",
+        description = "Control daemon for an instrumented powder recoater: recoats, prints, sequences, calibration, run history and live streams."
+    ),
+    components(schemas(ErrorBody)),
+    tags(
+        (name = "machine", description = "Status, motion, blade and safety"),
+        (name = "runs", description = "Recoats and the run history"),
+        (name = "prints", description = "Multi-layer prints"),
+        (name = "sequences", description = "Scripted sequences"),
+        (name = "calibration", description = "The guided weight calibration"),
+        (name = "sim", description = "The simulated machine only")
+    )
+)]
+struct ApiDoc;
+
+/// The body of every error answer.
+#[derive(serde::Serialize, utoipa::ToSchema)]
+pub struct ErrorBody {
+    /// What was wrong, for a person.
+    pub error: String,
+    /// The request field at fault, when there is one.
+    pub field: Option<String>,
+}
+
+/// Every route with its OpenAPI description. Routes are only ever added
+/// here, through `routes!`, so the document cannot miss one.
+fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa::OpenApi as _;
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(status))
+        .routes(routes!(start_recoat))
+        .routes(routes!(get_recoat))
+        .routes(routes!(get_recoat_trace))
+        .routes(routes!(list_runs))
+        .routes(routes!(get_run))
+        .routes(routes!(get_trace))
+        .routes(routes!(stream::upgrade))
+        .routes(routes!(metrics))
+        .routes(routes!(prints::list, prints::create))
+        .routes(routes!(prints::get_one))
+        .routes(routes!(prints::continue_print))
+        .routes(routes!(prints::pause))
+        .routes(routes!(prints::resume))
+        .routes(routes!(prints::cancel))
+        .routes(routes!(sequences::start))
+        .routes(routes!(sequences::get_one))
+        .routes(routes!(sequences::confirm))
+        .routes(routes!(sequences::cancel))
+        .routes(routes!(stop))
+        .routes(routes!(clear_alarm))
+        .routes(routes!(get_blade, put_blade))
+        .routes(routes!(home))
+        .routes(routes!(identify))
+        .routes(routes!(
+            calibration::get_session,
+            calibration::start,
+            calibration::cancel
+        ))
+        .routes(routes!(calibration::confirm))
+        .routes(routes!(calibration::sim_place, calibration::sim_clear))
+        .routes(routes!(openapi_json))
+}
+
+/// The OpenAPI 3 document of this API.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    routes().split_for_parts().1
+}
+
+#[utoipa::path(get, path = "/api/v1/openapi.json", tag = "machine", summary = "This document",
+    responses((status = 200, description = "The OpenAPI 3 document", body = serde_json::Value)))]
+async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
+    Json(openapi())
+}
+
 /// The whole API.
 pub fn app(state: AppState) -> Router {
-    Router::new()
-        .route("/api/v1/status", get(status))
-        .route("/api/v1/recoats", post(start_recoat))
-        .route("/api/v1/recoats/{id}", get(get_recoat))
-        .route("/api/v1/recoats/{id}/trace", get(get_trace))
-        .route("/api/v1/runs", get(list_runs))
-        .route("/api/v1/stream", get(stream::upgrade))
-        .route("/metrics", get(metrics))
-        .route("/api/v1/prints", get(prints::list).post(prints::create))
-        .route("/api/v1/prints/{id}", get(prints::get_one))
-        .route("/api/v1/prints/{id}/{action}", post(prints::action))
-        .route("/api/v1/runs/{id}", get(get_recoat))
-        .route("/api/v1/runs/{id}/trace", get(get_trace))
-        .route("/api/v1/sequences", post(sequences::start))
-        .route("/api/v1/sequences/{id}", get(sequences::get_one))
-        .route("/api/v1/sequences/{id}/{action}", post(sequences::action))
-        .route("/api/v1/stop", post(stop))
-        .route("/api/v1/alarm/clear", post(clear_alarm))
-        .route("/api/v1/blade", get(get_blade).put(put_blade))
-        .route("/api/v1/home", post(home))
-        .route("/api/v1/blade/identify", post(identify))
-        .route(
-            "/api/v1/calibration/sequence",
-            get(calibration::get_session)
-                .post(calibration::start)
-                .delete(calibration::cancel),
-        )
-        .route(
-            "/api/v1/calibration/sequence/confirm",
-            post(calibration::confirm),
-        )
-        .route(
-            "/api/v1/sim/load",
-            axum::routing::put(calibration::sim_place).delete(calibration::sim_clear),
-        )
+    let (router, _) = routes().split_for_parts();
+    router
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .layer(axum::middleware::from_fn_with_state(
             Arc::new(state.config.auth.clone()),
@@ -139,6 +184,8 @@ pub fn app(state: AppState) -> Router {
         .with_state(state)
 }
 
+#[utoipa::path(get, path = "/metrics", tag = "machine", summary = "Counters in the Prometheus text format",
+    responses((status = 200, description = "Prometheus text exposition format 0.0.4", content_type = "text/plain", body = String)))]
 async fn metrics(State(s): State<AppState>) -> Result<Response, ApiError> {
     let runs = s
         .runs
@@ -184,10 +231,15 @@ async fn metrics(State(s): State<AppState>) -> Result<Response, ApiError> {
         .into_response())
 }
 
+#[utoipa::path(get, path = "/api/v1/status", tag = "machine", summary = "The machine's status",
+    responses((status = 200, description = "State, phase, current run, axis, piezo voltages, blade, link, last error", body = serde_json::Value)))]
 async fn status(State(s): State<AppState>) -> Json<MachineStatus> {
     Json(s.device.status())
 }
 
+#[utoipa::path(post, path = "/api/v1/recoats", tag = "runs", summary = "Start or queue a recoat",
+    request_body = RecoatRequest,
+    responses((status = 202, description = "Accepted: `{id, state, location}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 async fn start_recoat(
     State(s): State<AppState>,
     body: Result<Json<RecoatRequest>, JsonRejection>,
@@ -224,19 +276,28 @@ async fn start_recoat(
 }
 
 /// Query of `GET /api/v1/runs`.
-#[derive(Debug, serde::Deserialize)]
+#[derive(Debug, serde::Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 struct RunsQuery {
+    /// Only runs of this kind (`recoat`, `print_layer`, `sequence`, …).
     kind: Option<String>,
+    /// Only runs in this state.
     status: Option<String>,
+    /// Only runs created at or after this time (RFC 3339, or a date).
     since: Option<String>,
+    /// Runs per page, 1–1000 (100).
     limit: Option<String>,
+    /// The previous page's `next_cursor`.
     cursor: Option<String>,
 }
 
 /// Most runs on one page.
 const MAX_PAGE: usize = 1000;
 
+#[utoipa::path(get, path = "/api/v1/runs", tag = "runs", summary = "The run history, newest first",
+    params(RunsQuery),
+    responses((status = 200, description = "`{runs, next_cursor}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 async fn list_runs(
     State(s): State<AppState>,
     q: Result<axum::extract::Query<RunsQuery>, axum::extract::rejection::QueryRejection>,
@@ -333,7 +394,21 @@ fn run_id(raw: &str) -> Result<u64, ApiError> {
         .map_err(|_| ApiError::not_found(format_args!("recoat {raw:?}")))
 }
 
-async fn get_recoat(
+#[utoipa::path(get, path = "/api/v1/recoats/{id}", tag = "runs", summary = "One recoat run",
+    params(("id" = u64, Path, description = "Run id")),
+    responses((status = 200, description = "The run record", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn get_recoat(state: State<AppState>, id: Path<String>) -> Result<Json<RunRecord>, ApiError> {
+    run_record(state, id).await
+}
+
+#[utoipa::path(get, path = "/api/v1/runs/{id}", tag = "runs", summary = "One run of any kind",
+    params(("id" = u64, Path, description = "Run id")),
+    responses((status = 200, description = "The run record", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn get_run(state: State<AppState>, id: Path<String>) -> Result<Json<RunRecord>, ApiError> {
+    run_record(state, id).await
+}
+
+async fn run_record(
     State(s): State<AppState>,
     Path(raw): Path<String>,
 ) -> Result<Json<RunRecord>, ApiError> {
@@ -344,7 +419,21 @@ async fn get_recoat(
         .ok_or_else(|| ApiError::not_found(format_args!("recoat {id}")))
 }
 
-async fn get_trace(
+#[utoipa::path(get, path = "/api/v1/recoats/{id}/trace", tag = "runs", summary = "A recoat's force trace",
+    params(("id" = u64, Path, description = "Run id")),
+    responses((status = 200, description = "The trace CSV", content_type = "text/csv", body = String), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn get_recoat_trace(state: State<AppState>, id: Path<String>) -> Result<Response, ApiError> {
+    trace_csv(state, id).await
+}
+
+#[utoipa::path(get, path = "/api/v1/runs/{id}/trace", tag = "runs", summary = "A run's force trace",
+    params(("id" = u64, Path, description = "Run id")),
+    responses((status = 200, description = "The trace CSV", content_type = "text/csv", body = String), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn get_trace(state: State<AppState>, id: Path<String>) -> Result<Response, ApiError> {
+    trace_csv(state, id).await
+}
+
+async fn trace_csv(
     State(s): State<AppState>,
     Path(raw): Path<String>,
 ) -> Result<Response, ApiError> {
@@ -366,21 +455,27 @@ async fn get_trace(
     }
 }
 
+#[utoipa::path(post, path = "/api/v1/stop", tag = "machine", summary = "Stop everything: the safe state",
+    responses((status = 200, description = "`{stopped, aborted_run}` once the machine is safe", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 async fn stop(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
     let aborted = s.jobs.stop_all().await?;
     Ok(Json(json!({ "stopped": true, "aborted_run": aborted })))
 }
 
+#[utoipa::path(post, path = "/api/v1/alarm/clear", tag = "machine", summary = "Clear a motion-controller alarm",
+    responses((status = 200, description = "`{cleared: true}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 async fn clear_alarm(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
     s.device.clear_alarm().await?;
     Ok(Json(json!({ "cleared": true })))
 }
 
 /// A blade move request.
-#[derive(Debug, serde::Deserialize)]
+#[derive(Debug, serde::Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct BladeRequest {
+    /// Level height, µm down from the raised blade.
     height_um: f64,
+    /// Right minus left, µm.
     #[serde(default)]
     tilt_um: f64,
 }
@@ -403,10 +498,15 @@ impl From<BladeError> for ApiError {
     }
 }
 
+#[utoipa::path(get, path = "/api/v1/blade", tag = "machine", summary = "The blade: commanded and predicted heights",
+    responses((status = 200, description = "Commanded height and tilt, predicted left/right, model, reach, volts", body = serde_json::Value)))]
 async fn get_blade(State(s): State<AppState>) -> Json<BladeReport> {
     Json(s.device.status().blade)
 }
 
+#[utoipa::path(put, path = "/api/v1/blade", tag = "machine", summary = "Move the blade through the positioner",
+    request_body = BladeRequest,
+    responses((status = 200, description = "The blade afterwards", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 async fn put_blade(
     State(s): State<AppState>,
     body: Result<Json<BladeRequest>, JsonRejection>,
@@ -421,11 +521,15 @@ async fn put_blade(
     Ok(Json(s.device.set_blade(req.height_um, req.tilt_um).await?))
 }
 
+#[utoipa::path(post, path = "/api/v1/home", tag = "machine", summary = "Home the axis, blade raised",
+    responses((status = 200, description = "`{homed: true}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 async fn home(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
     s.device.home().await?;
     Ok(Json(json!({ "homed": true })))
 }
 
+#[utoipa::path(post, path = "/api/v1/blade/identify", tag = "machine", summary = "Positioner identification sweep",
+    responses((status = 200, description = "Sweep file, rows, model file and fit", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 async fn identify(
     State(s): State<AppState>,
 ) -> Result<Json<crate::device::IdentifyReport>, ApiError> {
@@ -438,10 +542,11 @@ mod calibration {
     use crate::calseq::{Axis, Sequence, Session, SessionState};
 
     /// Body of `POST /api/v1/calibration/sequence` (all optional).
-    #[derive(Debug, Default, serde::Deserialize)]
+    #[derive(Debug, Default, serde::Deserialize, utoipa::ToSchema)]
     #[serde(deny_unknown_fields)]
     pub(super) struct StartRequest {
         /// A sequence file on the daemon's machine.
+        #[schema(value_type = Option<String>)]
         file: Option<std::path::PathBuf>,
         /// The sequence itself, as TOML text.
         sequence: Option<String>,
@@ -453,6 +558,9 @@ mod calibration {
         )
     }
 
+    #[utoipa::path(post, path = "/api/v1/calibration/sequence", tag = "calibration", summary = "Start a guided weight calibration",
+        request_body(content = Option<StartRequest>, description = "Empty: the configured sequence file"),
+        responses((status = 201, description = "The session", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn start(
         State(s): State<AppState>,
         body: axum::body::Bytes,
@@ -506,6 +614,8 @@ mod calibration {
         Ok((StatusCode::CREATED, body).into_response())
     }
 
+    #[utoipa::path(get, path = "/api/v1/calibration/sequence", tag = "calibration", summary = "The latest calibration session",
+        responses((status = 200, description = "The session", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn get_session(
         State(s): State<AppState>,
     ) -> Result<Json<serde_json::Value>, ApiError> {
@@ -514,6 +624,8 @@ mod calibration {
         Ok(Json(serde_json::to_value(session).expect("serialisable")))
     }
 
+    #[utoipa::path(post, path = "/api/v1/calibration/sequence/confirm", tag = "calibration", summary = "Confirm the prompt and take the reading",
+        responses((status = 200, description = "The session after the reading", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn confirm(
         State(s): State<AppState>,
     ) -> Result<Json<serde_json::Value>, ApiError> {
@@ -562,6 +674,8 @@ mod calibration {
         Ok(Json(serde_json::to_value(&*session).expect("serialisable")))
     }
 
+    #[utoipa::path(delete, path = "/api/v1/calibration/sequence", tag = "calibration", summary = "Cancel the session (its readings stay)",
+        responses((status = 200, description = "The session, cancelled", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn cancel(
         State(s): State<AppState>,
     ) -> Result<Json<serde_json::Value>, ApiError> {
@@ -581,11 +695,15 @@ mod calibration {
     }
 
     /// A weight on the simulated blade.
-    #[derive(Debug, serde::Deserialize)]
+    #[derive(Debug, serde::Deserialize, utoipa::ToSchema)]
     #[serde(deny_unknown_fields)]
     pub(super) struct SimLoad {
+        /// Mass, g (0–5000).
         mass_g: f64,
+        /// Loading direction.
+        #[schema(value_type = String, example = "normal")]
         axis: Axis,
+        /// Where along the blade, −1 left flexure … +1 right.
         position: f64,
     }
 
@@ -595,6 +713,9 @@ mod calibration {
             .ok_or_else(|| ApiError::not_found("simulated machine (backend is not \"sim\")"))
     }
 
+    #[utoipa::path(put, path = "/api/v1/sim/load", tag = "sim", summary = "Put a weight on the simulated blade",
+        request_body = SimLoad,
+        responses((status = 200, description = "The load placed", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn sim_place(
         State(s): State<AppState>,
         body: Result<Json<SimLoad>, JsonRejection>,
@@ -630,6 +751,8 @@ mod calibration {
         Ok(Json(serde_json::to_value(load).expect("serialisable")))
     }
 
+    #[utoipa::path(delete, path = "/api/v1/sim/load", tag = "sim", summary = "Take the weight off the simulated blade",
+        responses((status = 200, description = "`{load: null}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn sim_clear(
         State(s): State<AppState>,
     ) -> Result<Json<serde_json::Value>, ApiError> {
@@ -645,6 +768,8 @@ mod stream {
 
     use super::*;
 
+    #[utoipa::path(get, path = "/api/v1/stream", tag = "runs", summary = "Live stream (WebSocket): status changes, samples, sequence progress",
+        responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn upgrade(State(s): State<AppState>, ws: WebSocketUpgrade) -> Response {
         ws.on_upgrade(move |socket| serve(socket, s))
     }
@@ -748,20 +873,29 @@ mod prints {
     use crate::jobs::PrintRecord;
 
     /// Body of `POST /api/v1/prints`.
-    #[derive(Debug, serde::Deserialize)]
+    #[derive(Debug, serde::Deserialize, utoipa::ToSchema)]
     #[serde(deny_unknown_fields)]
     pub(super) struct PrintRequest {
+        /// Number of layers, 1–100000.
         layers: u32,
+        /// Blade velocity, mm/s.
         velocity_mm_s: f64,
+        /// Layer thickness, µm.
         layer_um: f64,
+        /// Pass length, mm (the configured travel if absent).
         travel_mm: Option<f64>,
+        /// Blade height, µm (the configured one if absent).
         blade_height_um: Option<f64>,
+        /// Wait after each layer instead of a `continue` call, s.
         dwell_s: Option<f64>,
     }
 
     /// Most layers in one print.
     const MAX_LAYERS: u32 = 100_000;
 
+    #[utoipa::path(post, path = "/api/v1/prints", tag = "prints", summary = "Queue a print",
+        request_body = PrintRequest,
+        responses((status = 201, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn create(
         State(s): State<AppState>,
         body: Result<Json<PrintRequest>, JsonRejection>,
@@ -806,6 +940,9 @@ mod prints {
             .map_err(|_| ApiError::not_found(format_args!("print {raw:?}")))
     }
 
+    #[utoipa::path(get, path = "/api/v1/prints/{id}", tag = "prints", summary = "One print",
+        params(("id" = u64, Path, description = "Print id")),
+        responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn get_one(
         State(s): State<AppState>,
         Path(raw): Path<String>,
@@ -813,25 +950,56 @@ mod prints {
         Ok(Json(s.jobs.print(print_id(&raw)?)?))
     }
 
+    #[utoipa::path(get, path = "/api/v1/prints", tag = "prints", summary = "The newest 100 prints",
+        responses((status = 200, description = "`{prints}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn list(
         State(s): State<AppState>,
     ) -> Result<Json<serde_json::Value>, ApiError> {
         Ok(Json(json!({ "prints": s.jobs.prints(100)? })))
     }
 
-    pub(super) async fn action(
+    #[utoipa::path(post, path = "/api/v1/prints/{id}/continue", tag = "prints", summary = "The layer is exposed: start the next",
+        params(("id" = u64, Path, description = "Print id")),
+        responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+    pub(super) async fn continue_print(
         State(s): State<AppState>,
-        Path((raw, action)): Path<(String, String)>,
+        Path(raw): Path<String>,
     ) -> Result<Json<PrintRecord>, ApiError> {
         let id = print_id(&raw)?;
-        let p = match action.as_str() {
-            "continue" => s.jobs.continue_print(id)?,
-            "pause" => s.jobs.pause(id)?,
-            "resume" => s.jobs.resume(id)?,
-            "cancel" => s.jobs.cancel(id).await?,
-            _ => return Err(ApiError::new(StatusCode::NOT_FOUND, "no such endpoint")),
-        };
-        Ok(Json(p))
+        Ok(Json(s.jobs.continue_print(id)?))
+    }
+
+    #[utoipa::path(post, path = "/api/v1/prints/{id}/pause", tag = "prints", summary = "Pause between layers",
+        params(("id" = u64, Path, description = "Print id")),
+        responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+    pub(super) async fn pause(
+        State(s): State<AppState>,
+        Path(raw): Path<String>,
+    ) -> Result<Json<PrintRecord>, ApiError> {
+        let id = print_id(&raw)?;
+        Ok(Json(s.jobs.pause(id)?))
+    }
+
+    #[utoipa::path(post, path = "/api/v1/prints/{id}/resume", tag = "prints", summary = "Resume a paused print",
+        params(("id" = u64, Path, description = "Print id")),
+        responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+    pub(super) async fn resume(
+        State(s): State<AppState>,
+        Path(raw): Path<String>,
+    ) -> Result<Json<PrintRecord>, ApiError> {
+        let id = print_id(&raw)?;
+        Ok(Json(s.jobs.resume(id)?))
+    }
+
+    #[utoipa::path(post, path = "/api/v1/prints/{id}/cancel", tag = "prints", summary = "Cancel a print",
+        params(("id" = u64, Path, description = "Print id")),
+        responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+    pub(super) async fn cancel(
+        State(s): State<AppState>,
+        Path(raw): Path<String>,
+    ) -> Result<Json<PrintRecord>, ApiError> {
+        let id = print_id(&raw)?;
+        Ok(Json(s.jobs.cancel(id).await?))
     }
 }
 
@@ -841,15 +1009,23 @@ mod sequences {
     use crate::sequence::{Plan, Progress};
 
     /// JSON body of `POST /api/v1/sequences` (a TOML body is the file itself).
-    #[derive(Debug, serde::Deserialize)]
+    #[derive(Debug, serde::Deserialize, utoipa::ToSchema)]
+    #[schema(as = SequenceStartRequest)]
     #[serde(deny_unknown_fields)]
     pub(super) struct StartRequest {
         /// A sequence file on the daemon's machine.
+        #[schema(value_type = Option<String>)]
         file: Option<std::path::PathBuf>,
         /// The sequence itself, as TOML text.
         sequence: Option<String>,
     }
 
+    #[utoipa::path(post, path = "/api/v1/sequences", tag = "sequences", summary = "Queue a sequence file",
+        request_body(content(
+            (String = "application/toml"),
+            (StartRequest = "application/json")
+        ), description = "The sequence file (TOML), or JSON naming a file or carrying the text"),
+        responses((status = 202, description = "The queued sequence's progress", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn start(
         State(s): State<AppState>,
         headers: axum::http::HeaderMap,
@@ -915,6 +1091,9 @@ mod sequences {
             .map_err(|_| ApiError::not_found(format_args!("sequence {raw:?}")))
     }
 
+    #[utoipa::path(get, path = "/api/v1/sequences/{id}", tag = "sequences", summary = "A sequence's progress",
+        params(("id" = u64, Path, description = "Sequence (run) id")),
+        responses((status = 200, description = "Its progress and step log", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
     pub(super) async fn get_one(
         State(s): State<AppState>,
         Path(raw): Path<String>,
@@ -922,16 +1101,25 @@ mod sequences {
         Ok(Json(s.jobs.sequence(sequence_id(&raw)?)?))
     }
 
-    pub(super) async fn action(
+    #[utoipa::path(post, path = "/api/v1/sequences/{id}/confirm", tag = "sequences", summary = "Confirm the prompt the sequence waits at",
+        params(("id" = u64, Path, description = "Sequence (run) id")),
+        responses((status = 200, description = "Its progress", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+    pub(super) async fn confirm(
         State(s): State<AppState>,
-        Path((raw, action)): Path<(String, String)>,
+        Path(raw): Path<String>,
     ) -> Result<Json<Progress>, ApiError> {
         let id = sequence_id(&raw)?;
-        let p = match action.as_str() {
-            "confirm" => s.jobs.confirm_sequence(id)?,
-            "cancel" => s.jobs.cancel_sequence(id).await?,
-            _ => return Err(ApiError::new(StatusCode::NOT_FOUND, "no such endpoint")),
-        };
-        Ok(Json(p))
+        Ok(Json(s.jobs.confirm_sequence(id)?))
+    }
+
+    #[utoipa::path(post, path = "/api/v1/sequences/{id}/cancel", tag = "sequences", summary = "Cancel a queued or running sequence",
+        params(("id" = u64, Path, description = "Sequence (run) id")),
+        responses((status = 200, description = "Its progress", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+    pub(super) async fn cancel(
+        State(s): State<AppState>,
+        Path(raw): Path<String>,
+    ) -> Result<Json<Progress>, ApiError> {
+        let id = sequence_id(&raw)?;
+        Ok(Json(s.jobs.cancel_sequence(id).await?))
     }
 }
