@@ -791,7 +791,14 @@ where
         self.status.state = DaemonState::Stopped;
         self.status.phase = None;
         self.publish();
-        tracing::info!("device task ended in the safe state");
+        let axis = self.status.stepper.as_ref();
+        tracing::info!(
+            left_v = self.status.piezo.left_v,
+            right_v = self.status.piezo.right_v,
+            axis_velocity_mm_s = axis.map(|a| a.velocity_mm_s),
+            axis_state = axis.map(|a| format!("{:?}", a.state)),
+            "device task ended in the safe state"
+        );
     }
 
     /// Answers every queued command except a stop or a shutdown with "busy

@@ -182,7 +182,7 @@ fn a_run_cut_short_by_a_crash_is_interrupted_after_restart() {
 }
 
 #[test]
-fn json_logs_are_one_object_per_line_and_name_the_closed_run() {
+fn json_logs_show_the_closed_run_and_the_safe_state_after_sigterm() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("daemon.log");
     let mut d =
@@ -208,4 +208,13 @@ fn json_logs_are_one_object_per_line_and_name_the_closed_run() {
                 .contains(&id.to_string())
     });
     assert!(run_logged, "no event names run {id}: {text}");
+    // The last word of the device task: both piezos at 0 V, the axis at
+    // rest, after the pass SIGTERM cut short.
+    let end = events
+        .iter()
+        .find(|e| e["fields"]["message"] == "device task ended in the safe state")
+        .unwrap_or_else(|| panic!("no safe-state event: {text}"));
+    assert_eq!(end["fields"]["left_v"], 0.0, "{end}");
+    assert_eq!(end["fields"]["right_v"], 0.0, "{end}");
+    assert_eq!(end["fields"]["axis_velocity_mm_s"], 0.0, "{end}");
 }
