@@ -408,24 +408,29 @@ impl Jobs {
     /// # Errors
     /// [`StartError::Unavailable`] if the device task has ended.
     pub async fn stop_all(&self) -> Result<Option<u64>, StartError> {
-        let dropped: Vec<Job> = {
-            let mut inner = self.lock();
-            let mut all: Vec<Job> = inner.queue.drain(..).collect();
-            // The sequence being carried out is cancelled and closed by its
-            // runner, which logs the step the stop interrupted.
-            all.extend(
-                inner
-                    .active
-                    .clone()
-                    .filter(|j| !matches!(j, Job::Sequence { .. })),
-            );
-            if let Some((_, c)) = &inner.sequence {
-                c.cancel("stopped by the operator");
-            }
-            all
-        };
+        let dropped = self.take_jobs(false, "stopped by the operator");
         self.close_jobs(dropped, "stopped by the operator");
         self.device.stop().await
+    }
+
+    /// Empties the queue and returns its jobs with the active one, except
+    /// an active sequence: that is cancelled with `why` and closed by its
+    /// runner, which logs the step it interrupted. With `close`, no job
+    /// starts afterwards.
+    fn take_jobs(&self, close: bool, why: &str) -> Vec<Job> {
+        let mut inner = self.lock();
+        inner.closed |= close;
+        let mut all: Vec<Job> = inner.queue.drain(..).collect();
+        all.extend(
+            inner
+                .active
+                .clone()
+                .filter(|j| !matches!(j, Job::Sequence { .. })),
+        );
+        if let Some((_, c)) = &inner.sequence {
+            c.cancel(why);
+        }
+        all
     }
 
     /// Closes the jobs at shutdown, before the device task goes to the
@@ -434,21 +439,7 @@ impl Jobs {
     /// carried out is cancelled (see [`Jobs::finish_shutdown`]). The run
     /// the device task is carrying out is closed by the device task itself.
     pub fn shutdown(&self) {
-        let dropped: Vec<Job> = {
-            let mut inner = self.lock();
-            inner.closed = true;
-            let mut all: Vec<Job> = inner.queue.drain(..).collect();
-            all.extend(
-                inner
-                    .active
-                    .clone()
-                    .filter(|j| !matches!(j, Job::Sequence { .. })),
-            );
-            if let Some((_, c)) = &inner.sequence {
-                c.cancel("the daemon shut down");
-            }
-            all
-        };
+        let dropped = self.take_jobs(true, "the daemon shut down");
         for j in &dropped {
             if let Job::Print { id } = j {
                 let _ = self.change(*id, |p| {

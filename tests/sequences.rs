@@ -129,6 +129,19 @@ fn follow(d: &Daemon, id: u64, timeout: Duration) -> Value {
     }
 }
 
+/// Waits (10 s at most) until sequence `id` is in `state`; returns it.
+fn wait_state(d: &Daemon, id: u64, state: &str) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let p = d.get_json(&format!("/api/v1/sequences/{id}"));
+        if p["state"] == state {
+            return p;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "not {state}: {p}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 #[test]
 fn a_sequence_file_runs_to_completion_and_its_result_is_stored() {
     let dir = tempfile::tempdir().unwrap();
@@ -255,11 +268,7 @@ fn bad_files_are_refused_and_cancel_stop_and_shutdown_end_a_sequence_safely() {
         "name = 'p'\n[[step]]\ndo = 'prompt'\nmessage = 'wait for me'\n[[step]]\ndo = 'home'",
     );
     let id = r.json::<Value>().unwrap()["id"].as_u64().unwrap();
-    let t0 = Instant::now();
-    while d.get_json(&format!("/api/v1/sequences/{id}"))["state"] != "waiting_for_operator" {
-        assert!(t0.elapsed() < Duration::from_secs(10));
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    wait_state(&d, id, "waiting_for_operator");
     let r = d.post_json(&format!("/api/v1/sequences/{id}/cancel"), &json!({}));
     assert_eq!(r.status(), 200);
     let p: Value = r.json().unwrap();
@@ -282,15 +291,7 @@ fn bad_files_are_refused_and_cancel_stop_and_shutdown_end_a_sequence_safely() {
         s["phase"] == "pass" && s["stepper"]["position_mm"].as_f64().unwrap() > 10.0
     });
     assert_eq!(d.post_json("/api/v1/stop", &json!({})).status(), 200);
-    let t0 = Instant::now();
-    let p = loop {
-        let p = d.get_json(&format!("/api/v1/sequences/{id}"));
-        if p["state"] == "aborted" {
-            break p;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(10), "{p}");
-        std::thread::sleep(Duration::from_millis(10));
-    };
+    let p = wait_state(&d, id, "aborted");
     assert_eq!(p["log"].as_array().unwrap().len(), 2, "{p}");
     let recoat = d.get_json("/api/v1/runs?kind=recoat")["runs"][0].clone();
     assert_eq!(recoat["sequence_id"], id);
@@ -306,11 +307,7 @@ fn bad_files_are_refused_and_cancel_stop_and_shutdown_end_a_sequence_safely() {
         "name = 't'\n[[step]]\ndo = 'prompt'\nmessage = 'forever'",
     );
     let id = r.json::<Value>().unwrap()["id"].as_u64().unwrap();
-    let t0 = Instant::now();
-    while d.get_json(&format!("/api/v1/sequences/{id}"))["state"] != "waiting_for_operator" {
-        assert!(t0.elapsed() < Duration::from_secs(10));
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    wait_state(&d, id, "waiting_for_operator");
     d.signal("TERM");
     assert!(d.wait_exit(Duration::from_secs(15)).success());
     let db = rusqlite::Connection::open(dir.path().join("recoater.db")).unwrap();
