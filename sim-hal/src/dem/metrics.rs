@@ -1,0 +1,223 @@
+//! Bed measures: packing fraction in volumes (thesis 5.6), its spread,
+//! the surface height map and its roughness, and the angle of a heap.
+
+use std::f64::consts::PI;
+
+/// 12-point Gauss–Legendre nodes and weights on [−1, 1].
+const GL: [(f64, f64); 6] = [
+    (0.125_233_408_511_469, 0.249_147_045_813_403),
+    (0.367_831_498_998_180, 0.233_492_536_538_355),
+    (0.587_317_954_286_617, 0.203_167_426_723_066),
+    (0.769_902_674_194_305, 0.160_078_328_543_346),
+    (0.904_117_256_370_475, 0.106_939_325_995_318),
+    (0.981_560_634_246_719, 0.047_175_336_386_512),
+];
+
+/// Area of a disk of radius `rho` left of the chord at `u` from its centre.
+fn disk_left_of(rho: f64, u: f64) -> f64 {
+    if u <= -rho {
+        0.0
+    } else if u >= rho {
+        PI * rho * rho
+    } else {
+        rho * rho * (PI - (u / rho).acos()) + u * (rho * rho - u * u).sqrt()
+    }
+}
+
+/// Volume of a sphere (centre `x`, `z`, radius `r`) inside the slab
+/// x ∈ [x0, x1], z ∈ [z0, z1] (all of y), m³. Exact in z where the strip
+/// holds the whole cross-section; otherwise 12-point Gauss–Legendre in z.
+///
+/// ```
+/// let v = sim_hal::dem::metrics::sphere_volume_in_box(0.0, 0.0, 1.0, -2.0, 2.0, -2.0, 0.0);
+/// assert!((v - 2.0 / 3.0 * std::f64::consts::PI).abs() < 1e-12);
+/// ```
+pub fn sphere_volume_in_box(x: f64, z: f64, r: f64, x0: f64, x1: f64, z0: f64, z1: f64) -> f64 {
+    let (a, b) = ((z0 - z).max(-r), (z1 - z).min(r));
+    if a >= b || x + r <= x0 || x - r >= x1 {
+        return 0.0;
+    }
+    if x - r >= x0 && x + r <= x1 {
+        // Whole cross-sections: ∫ π (r² − s²) ds.
+        return PI * (r * r * (b - a) - (b * b * b - a * a * a) / 3.0);
+    }
+    let (mid, half) = (0.5 * (a + b), 0.5 * (b - a));
+    let mut v = 0.0;
+    for (t, w) in GL {
+        for s in [mid - half * t, mid + half * t] {
+            let rho = (r * r - s * s).max(0.0).sqrt();
+            v += w * (disk_left_of(rho, x1 - x) - disk_left_of(rho, x0 - x));
+        }
+    }
+    v * half
+}
+
+/// Packing fraction in bins along x of a layer z ∈ [z0, z1] over the
+/// periodic width `width_m`, between x0 and x0 + bins · bin_m.
+pub fn packing_bins(
+    pos: &[[f64; 3]],
+    radius: &[f64],
+    active: &[bool],
+    x0: f64,
+    bin_m: f64,
+    bins: usize,
+    z0: f64,
+    z1: f64,
+    width_m: f64,
+) -> Vec<f64> {
+    let mut vol = vec![0.0; bins];
+    for i in 0..pos.len() {
+        if !active[i] {
+            continue;
+        }
+        let (p, r) = (pos[i], radius[i]);
+        let first = (((p[0] - r - x0) / bin_m).floor().max(0.0)) as usize;
+        let last = (((p[0] + r - x0) / bin_m).floor()) as isize;
+        if last < 0 {
+            continue;
+        }
+        for (b, v) in vol
+            .iter_mut()
+            .enumerate()
+            .take((last as usize + 1).min(bins))
+            .skip(first)
+        {
+            let xa = x0 + b as f64 * bin_m;
+            *v += sphere_volume_in_box(p[0], p[2], r, xa, xa + bin_m, z0, z1);
+        }
+    }
+    let cell = bin_m * width_m * (z1 - z0);
+    vol.into_iter().map(|v| v / cell).collect()
+}
+
+/// Mean and (population) standard deviation.
+pub fn mean_std(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n;
+    (m, var.sqrt())
+}
+
+/// Surface height map over x ∈ [x0, x1] and the periodic width: at each
+/// grid node the top of the highest sphere above it, or `floor_z` where
+/// none is. Row-major in x, `ny` nodes across y.
+pub fn height_map(
+    pos: &[[f64; 3]],
+    radius: &[f64],
+    active: &[bool],
+    x0: f64,
+    x1: f64,
+    width_m: f64,
+    spacing_m: f64,
+    floor_z: f64,
+) -> (Vec<f64>, usize) {
+    let nx = (((x1 - x0) / spacing_m).round() as usize).max(1);
+    let ny = ((width_m / spacing_m).round() as usize).max(1);
+    let (hx, hy) = ((x1 - x0) / nx as f64, width_m / ny as f64);
+    let mut h = vec![floor_z; nx * ny];
+    for i in 0..pos.len() {
+        if !active[i] {
+            continue;
+        }
+        let (p, r) = (pos[i], radius[i]);
+        if p[0] + r < x0 || p[0] - r > x1 {
+            continue;
+        }
+        let ia = ((p[0] - r - x0) / hx - 0.5).ceil().max(0.0) as usize;
+        let ib = (((p[0] + r - x0) / hx - 0.5).floor() as isize).min(nx as isize - 1);
+        let ja = ((p[1] - r) / hy - 0.5).ceil() as isize;
+        let jb = ((p[1] + r) / hy - 0.5).floor() as isize;
+        if ib < ia as isize {
+            continue;
+        }
+        for ix in ia..=(ib as usize) {
+            let dx = x0 + (ix as f64 + 0.5) * hx - p[0];
+            for jy in ja..=jb {
+                let dy = (jy as f64 + 0.5) * hy - p[1];
+                let q = r * r - dx * dx - dy * dy;
+                if q > 0.0 {
+                    let top = p[2] + q.sqrt();
+                    let k = ix * ny + jy.rem_euclid(ny as isize) as usize;
+                    if top > h[k] {
+                        h[k] = top;
+                    }
+                }
+            }
+        }
+    }
+    (h, ny)
+}
+
+/// Angle of a heap from its surface profile, degrees: a least-squares
+/// line through each flank, from `edge_m` inside the platform edges up to
+/// 85 % of the peak height, averaged over both flanks. `profile` holds
+/// (x, height) pairs sorted by x. Returns (mean, left, right).
+pub fn heap_angle_deg(profile: &[(f64, f64)], x_min: f64, x_max: f64, edge_m: f64) -> (f64, f64, f64) {
+    let inside: Vec<(f64, f64)> = profile
+        .iter()
+        .copied()
+        .filter(|(x, _)| *x >= x_min + edge_m && *x <= x_max - edge_m)
+        .collect();
+    if inside.len() < 4 {
+        return (f64::NAN, f64::NAN, f64::NAN);
+    }
+    let (ipk, &(_, hpk)) = inside
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.1.total_cmp(&b.1.1))
+        .expect("non-empty");
+    let fit = |pts: &[(f64, f64)]| -> f64 {
+        let pts: Vec<&(f64, f64)> = pts.iter().filter(|(_, h)| *h <= 0.85 * hpk).collect();
+        if pts.len() < 2 {
+            return f64::NAN;
+        }
+        let n = pts.len() as f64;
+        let mx = pts.iter().map(|p| p.0).sum::<f64>() / n;
+        let my = pts.iter().map(|p| p.1).sum::<f64>() / n;
+        let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+        let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
+        (sxy / sxx).abs().atan().to_degrees()
+    };
+    let left = fit(&inside[..=ipk]);
+    let right = fit(&inside[ipk..]);
+    (0.5 * (left + right), left, right)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sphere_in_box_matches_quadrants_and_whole() {
+        let r = 1.0;
+        let full = 4.0 / 3.0 * PI;
+        let q = sphere_volume_in_box(0.0, 0.0, r, 0.0, 5.0, 0.0, 5.0);
+        assert!((q - full / 4.0).abs() < 1e-3 * full, "{q}");
+        let w = sphere_volume_in_box(0.3, 0.1, r, -5.0, 5.0, -5.0, 5.0);
+        assert!((w - full).abs() < 1e-12);
+        // Bins add up to the whole sphere.
+        let parts: f64 = (0..8)
+            .map(|k| {
+                let a = -2.0 + 0.5 * k as f64;
+                sphere_volume_in_box(0.17, 0.0, r, a, a + 0.5, -0.4, 5.0)
+            })
+            .sum();
+        let slab = sphere_volume_in_box(0.17, 0.0, r, -5.0, 5.0, -0.4, 5.0);
+        assert!((parts - slab).abs() < 2e-3 * slab, "{parts} {slab}");
+    }
+
+    #[test]
+    fn heap_angle_of_a_triangle() {
+        let prof: Vec<(f64, f64)> = (0..101)
+            .map(|k| {
+                let x = -1.0 + 0.02 * k as f64;
+                (x, (1.0 - x.abs()) * 40f64.to_radians().tan())
+            })
+            .collect();
+        let (m, l, r) = heap_angle_deg(&prof, -1.0, 1.0, 0.05);
+        assert!((m - 40.0).abs() < 0.5 && (l - r).abs() < 0.5, "{m} {l} {r}");
+    }
+}

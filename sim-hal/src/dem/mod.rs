@@ -1,0 +1,34 @@
+//! Discrete element model of powder spreading with cohesion (thesis
+//! chapter 5, Table 5.1): spheres with a lognormal size distribution,
+//! penalty contacts with restitution-matched damping, Coulomb friction and
+//! rolling resistance with spring histories, DMT adhesion with a linearised
+//! van der Waals tail, gravity, and rigid walls.
+//!
+//! The pieces are separate: force laws ([`contact`]), neighbour search
+//! ([`neighbors`]), walls ([`geometry`]), the particle system and its
+//! integrator ([`system`]), bed measures ([`metrics`]), and the scenarios
+//! built from them: spreading ([`run_recoat`]) and angle of repose
+//! ([`run_repose`]), with the helpers the validation setups share
+//! ([`scenario`]). All quantities inside are SI; the parameter structs use
+//! the machine's units (µm, mm/s) and say so in their names.
+//!
+//! Results are deterministic for a seed and do not depend on the number of
+//! threads. The model, its defaults and its validation are described in
+//! `docs/dem.md`.
+
+pub mod contact;
+pub mod geometry;
+pub mod metrics;
+pub mod neighbors;
+pub mod psd;
+pub mod recoat;
+pub mod repose;
+pub mod scenario;
+pub mod system;
+
+pub use contact::{ContactParams, GAMMA0_J_M2, NormalLaw};
+pub use psd::SizeSpec;
+pub use recoat::{BladeGeometry, ForceSample, RecoatMetrics, RecoatParams, RecoatResult, run_recoat};
+pub use repose::{ReposeParams, ReposeResult, run_repose};
+pub use scenario::{Numerics, ParamError, Phase, Progress};
+pub use system::{SimConfig, Simulation, StageTimes};

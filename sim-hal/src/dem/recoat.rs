@@ -1,0 +1,446 @@
+//! The spreading scenario: a heap on the supply floor ahead of a rigid
+//! blade, a build plate one layer below the supply floor, the blade moving
+//! at the recoat velocity; the layer it leaves is measured.
+//!
+//! x runs along the travel with the build plate starting at x = 0, y across
+//! the blade (periodic), z up from the build plate.
+
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use serde::{Deserialize, Serialize};
+
+use super::contact::ContactParams;
+use super::geometry::{Shape, Wall};
+use super::metrics;
+use super::neighbors::Domain;
+use super::psd::SizeSpec;
+use super::scenario::{self, Numerics, ParamError, Phase, Progress};
+use super::system::StageTimes;
+
+/// Shape of the blade's tip: a flat vertical front face, a flat bottom.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BladeGeometry {
+    /// Blade thickness along the travel, µm.
+    pub thickness_um: f64,
+    /// Radius of the bottom edges, µm (0: sharp).
+    pub edge_radius_um: f64,
+}
+
+impl Default for BladeGeometry {
+    fn default() -> Self {
+        Self {
+            thickness_um: 200.0,
+            edge_radius_um: 0.0,
+        }
+    }
+}
+
+/// Parameters of one spreading run. `Default` is the calibrated medium
+/// powder (15–45 µm, γ = γ0) at CI scale (about a thousand particles).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecoatParams {
+    /// Size distribution.
+    pub powder: SizeSpec,
+    /// Particle density, kg/m³ (Ti-6Al-4V).
+    pub density_kg_m3: f64,
+    /// Contact model, including γ/γ0 and rolling resistance.
+    pub contact: ContactParams,
+    /// Time step, skin and threads.
+    pub numerics: Numerics,
+    /// Layer thickness: how far the build plate lies below the supply
+    /// floor, µm (default 2 d_max of the medium powder).
+    pub layer_um: f64,
+    /// Height of the blade tip above the build plate, µm (None: the layer
+    /// thickness, level with the supply floor).
+    pub gap_um: Option<f64>,
+    /// Blade velocity, mm/s.
+    pub velocity_mm_s: f64,
+    /// Periodic width across the blade, µm (default 4 d_max).
+    pub width_um: f64,
+    /// Length of the build plate over which the layer is measured, mm.
+    pub window_mm: f64,
+    /// Powder in the heap over what a layer of packing fraction 0.55 over
+    /// the whole travel would take.
+    pub dose_factor: f64,
+    /// Height of the block of loose powder the heap settles from, µm.
+    pub heap_height_um: f64,
+    /// Blade tip shape.
+    pub blade: BladeGeometry,
+    /// Settling time before the blade moves, ms.
+    pub settle_ms: f64,
+    /// Settling time after it stops, ms.
+    pub relax_ms: f64,
+    /// Length of the packing-fraction volumes along x, µm (None: d_max).
+    pub bin_um: Option<f64>,
+    /// Interval of the force time series, µs.
+    pub sample_interval_us: f64,
+    /// Seed of sizes and positions.
+    pub seed: u64,
+}
+
+impl Default for RecoatParams {
+    fn default() -> Self {
+        Self {
+            powder: SizeSpec::MEDIUM,
+            density_kg_m3: 4430.0,
+            contact: ContactParams::default(),
+            numerics: Numerics::default(),
+            layer_um: 90.0,
+            gap_um: None,
+            velocity_mm_s: 50.0,
+            width_um: 180.0,
+            window_mm: 0.5,
+            dose_factor: 1.6,
+            heap_height_um: 400.0,
+            blade: BladeGeometry::default(),
+            settle_ms: 1.0,
+            relax_ms: 0.2,
+            bin_um: None,
+            sample_interval_us: 10.0,
+            seed: 1,
+        }
+    }
+}
+
+fn positive(name: &str, v: f64) -> Result<(), ParamError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(ParamError(format!("{name} must be > 0, got {v}")))
+    }
+}
+
+fn non_negative(name: &str, v: f64) -> Result<(), ParamError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(ParamError(format!("{name} must be ≥ 0, got {v}")))
+    }
+}
+
+impl RecoatParams {
+    /// The blade gap above the build plate, µm.
+    pub fn gap(&self) -> f64 {
+        self.gap_um.unwrap_or(self.layer_um)
+    }
+
+    /// Checks every parameter.
+    ///
+    /// # Errors
+    /// A [`ParamError`] naming the first bad parameter.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        self.powder.validate().map_err(ParamError)?;
+        self.contact.validate().map_err(ParamError)?;
+        self.numerics.validate().map_err(ParamError)?;
+        positive("density_kg_m3", self.density_kg_m3)?;
+        positive("layer_um", self.layer_um)?;
+        positive("velocity_mm_s", self.velocity_mm_s)?;
+        positive("window_mm", self.window_mm)?;
+        positive("heap_height_um", self.heap_height_um)?;
+        positive("blade.thickness_um", self.blade.thickness_um)?;
+        non_negative("blade.edge_radius_um", self.blade.edge_radius_um)?;
+        non_negative("settle_ms", self.settle_ms)?;
+        non_negative("relax_ms", self.relax_ms)?;
+        positive("sample_interval_us", self.sample_interval_us)?;
+        if !(self.dose_factor.is_finite() && self.dose_factor >= 1.0) {
+            return Err(ParamError(format!(
+                "dose_factor must be ≥ 1, got {}",
+                self.dose_factor
+            )));
+        }
+        let psd = self.powder.fit();
+        let gap = self.gap();
+        if !(gap.is_finite() && gap >= psd.d_min_um) {
+            return Err(ParamError(format!(
+                "gap_um {gap} is smaller than the smallest particle, d_min = {:.1} µm",
+                psd.d_min_um
+            )));
+        }
+        if !(self.width_um.is_finite() && self.width_um >= 3.0 * psd.d_max_um) {
+            return Err(ParamError(format!(
+                "width_um must be at least 3 d_max = {:.0} µm, got {}",
+                3.0 * psd.d_max_um,
+                self.width_um
+            )));
+        }
+        if let Some(b) = self.bin_um {
+            positive("bin_um", b)?;
+            if b > 1e3 * self.window_mm {
+                return Err(ParamError(format!(
+                    "bin_um {b} is longer than the window ({} mm)",
+                    self.window_mm
+                )));
+            }
+        }
+        if self.velocity_mm_s * 1e-3 > 20.0 * self.contact.max_velocity_m_s {
+            return Err(ParamError(format!(
+                "velocity_mm_s {} is far above the velocity the contact stiffness is designed for ({} m/s)",
+                self.velocity_mm_s, self.contact.max_velocity_m_s
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One sample of the blade force time series.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ForceSample {
+    /// Time since the blade started, s.
+    pub t_s: f64,
+    /// Blade front face position from the start of the build plate, mm.
+    pub x_mm: f64,
+    /// Shear force per unit blade width, positive against the travel, N/m.
+    pub fx_n_per_m: f64,
+    /// Normal force per unit blade width, positive pushing the blade up,
+    /// N/m.
+    pub fz_n_per_m: f64,
+}
+
+/// Measures of a spread layer and of the blade forces.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RecoatMetrics {
+    /// Mean packing fraction of the layer volumes (plate to blade gap).
+    pub packing_fraction_mean: f64,
+    /// Standard deviation of the packing fraction between volumes.
+    pub packing_fraction_std: f64,
+    /// Standard deviation of the surface height map, µm (bare plate
+    /// counts as height 0).
+    pub roughness_um: f64,
+    /// Mean surface height, µm.
+    pub mean_height_um: f64,
+    /// Share of the map covered by powder.
+    pub coverage: f64,
+    /// Mean shear force per width while the blade crosses the plate, N/m.
+    pub fx_mean_n_per_m: f64,
+    /// RMS shear force per width, N/m.
+    pub fx_rms_n_per_m: f64,
+    /// Mean normal force per width, N/m.
+    pub fz_mean_n_per_m: f64,
+    /// RMS normal force per width, N/m.
+    pub fz_rms_n_per_m: f64,
+    /// Particles simulated.
+    pub particles: usize,
+    /// Particles centred in the measured window below the gap.
+    pub particles_in_layer: usize,
+    /// Smallest and largest diameters of the distribution, µm.
+    pub d_min_um: f64,
+    /// Largest diameter, µm.
+    pub d_max_um: f64,
+    /// Time step, s.
+    pub dt_s: f64,
+    /// Steps taken.
+    pub steps: u64,
+    /// Simulated time, s.
+    pub simulated_s: f64,
+    /// Wall-clock time, s.
+    pub wall_time_s: f64,
+    /// Wall-clock time per stage.
+    pub stage_times: StageTimes,
+}
+
+/// Result of [`run_recoat`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecoatResult {
+    /// The parameters run.
+    pub params: RecoatParams,
+    /// Summary measures.
+    pub metrics: RecoatMetrics,
+    /// Packing fraction of each volume along the window.
+    pub packing_bins: Vec<f64>,
+    /// Blade force time series.
+    pub series: Vec<ForceSample>,
+}
+
+/// Runs one spreading simulation. `progress` is called every few hundred
+/// steps.
+///
+/// # Errors
+/// A [`ParamError`] if the parameters do not validate.
+pub fn run_recoat(
+    params: &RecoatParams,
+    mut progress: impl FnMut(Progress),
+) -> Result<RecoatResult, ParamError> {
+    params.validate()?;
+    let wall_start = Instant::now();
+    let p = params;
+    let psd = p.powder.fit();
+    let (dmin, dmax) = (psd.d_min_um * 1e-6, psd.d_max_um * 1e-6);
+    let w = p.width_um * 1e-6;
+    let t = p.layer_um * 1e-6;
+    let gap = p.gap() * 1e-6;
+    let thick = p.blade.thickness_um * 1e-6;
+    let window = p.window_mm * 1e-3;
+    let x_w0 = 2.0 * dmax;
+    let x_w1 = x_w0 + window;
+    let x_end = x_w1 + thick + dmax;
+    let solid = p.dose_factor * 0.55 * t * w * x_end;
+    let heap_h = p.heap_height_um * 1e-6;
+    let heap_l = solid / (0.3 * w * heap_h);
+    let x_b0 = -heap_l - 0.5 * dmax;
+    let domain = Domain {
+        lo: [x_b0 - thick - dmax, 0.0, -dmax],
+        hi: [x_end + 1.5 * heap_l + 1e-3, w, t + 1.5 * heap_h + dmax],
+        periodic: [false, true, false],
+    };
+    let mut sim = scenario::powder_simulation(&p.contact, &p.numerics, &psd, p.density_kg_m3, domain);
+    sim.add_wall(Wall::floor(0.0));
+    sim.add_wall(Wall::fixed(Shape::Slab {
+        x_min: domain.lo[0] - 1e-3,
+        x_max: 0.0,
+        z_min: -1e-3,
+        z_max: t,
+        corner_m: 0.0,
+    }));
+    let mut blade = Wall::fixed(Shape::Slab {
+        x_min: -thick,
+        x_max: 0.0,
+        z_min: gap,
+        z_max: gap + 3.0 * heap_h + 1e-3,
+        corner_m: p.blade.edge_radius_um * 1e-6,
+    });
+    blade.offset_m = [x_b0, 0.0, 0.0];
+    let blade_id = sim.add_wall(blade);
+    let mut rng = StdRng::seed_from_u64(p.seed);
+    scenario::fill_box(
+        &mut sim,
+        &mut rng,
+        &psd,
+        [x_b0 + 0.02 * dmax, 0.0, t],
+        [-0.02 * dmax, w, t + heap_h],
+        solid,
+    );
+    let dt = sim.dt_s();
+    let v = p.velocity_mm_s * 1e-3;
+    let settle_steps = (p.settle_ms * 1e-3 / dt).ceil() as u64;
+    let move_steps = ((x_end - x_b0) / v / dt).ceil() as u64;
+    let relax_steps = (p.relax_ms * 1e-3 / dt).ceil() as u64;
+    let total = (settle_steps + move_steps + relax_steps).max(1) as f64;
+    let report_every = 500u64;
+    let mut report = |sim: &super::system::Simulation, phase| {
+        progress(Progress {
+            phase,
+            t_s: sim.time_s(),
+            fraction: (sim.steps() as f64 / total).min(1.0),
+            steps: sim.steps(),
+            particles: sim.active().iter().filter(|a| **a).count(),
+        })
+    };
+    for s in 0..settle_steps {
+        sim.step();
+        if s % report_every == 0 {
+            report(&sim, Phase::Settle);
+        }
+    }
+    sim.wall_mut(blade_id).velocity_m_s = [v, 0.0, 0.0];
+    let sample_steps = ((p.sample_interval_us * 1e-6 / dt).round() as u64).max(1);
+    let mut series = Vec::with_capacity((move_steps / sample_steps + 2) as usize);
+    let t_move = sim.time_s();
+    let mut s = 0u64;
+    loop {
+        let front = sim.wall(blade_id).offset_m[0];
+        if front >= x_end {
+            break;
+        }
+        sim.step();
+        s += 1;
+        if s % sample_steps == 0 {
+            let f = sim.wall_force_n(blade_id);
+            series.push(ForceSample {
+                t_s: sim.time_s() - t_move,
+                x_mm: sim.wall(blade_id).offset_m[0] * 1e3,
+                fx_n_per_m: -f[0] / w,
+                fz_n_per_m: f[2] / w,
+            });
+        }
+        if s % report_every == 0 {
+            report(&sim, Phase::Move);
+        }
+    }
+    sim.wall_mut(blade_id).velocity_m_s = [0.0; 3];
+    for s in 0..relax_steps {
+        sim.step();
+        if s % report_every == 0 {
+            report(&sim, Phase::Relax);
+        }
+    }
+    report(&sim, Phase::Relax);
+
+    let bin = p.bin_um.map_or(dmax, |b| b * 1e-6);
+    let nb = ((window / bin).floor() as usize).max(1);
+    let bins = metrics::packing_bins(
+        sim.positions(),
+        sim.radii(),
+        sim.active(),
+        x_w0,
+        bin,
+        nb,
+        0.0,
+        gap,
+        w,
+    );
+    let (phi, phi_std) = metrics::mean_std(&bins);
+    let spacing = 0.1 * psd.d50_um() * 1e-6;
+    let (hmap, _) = metrics::height_map(
+        sim.positions(),
+        sim.radii(),
+        sim.active(),
+        x_w0,
+        x_w1,
+        w,
+        spacing,
+        0.0,
+    );
+    let (h_mean, h_std) = metrics::mean_std(&hmap);
+    let coverage = hmap.iter().filter(|h| **h > 0.0).count() as f64 / hmap.len() as f64;
+    let in_layer = sim
+        .positions()
+        .iter()
+        .zip(sim.active())
+        .filter(|(q, a)| **a && q[0] >= x_w0 && q[0] < x_w1 && q[2] < gap)
+        .count();
+    let steady: Vec<&ForceSample> = series
+        .iter()
+        .filter(|f| f.x_mm * 1e-3 >= x_w0 && f.x_mm * 1e-3 <= x_end)
+        .collect();
+    let stat = |get: fn(&ForceSample) -> f64| {
+        if steady.is_empty() {
+            return (0.0, 0.0);
+        }
+        let n = steady.len() as f64;
+        let mean = steady.iter().map(|f| get(f)).sum::<f64>() / n;
+        let rms = (steady.iter().map(|f| get(f).powi(2)).sum::<f64>() / n).sqrt();
+        (mean, rms)
+    };
+    let (fx_mean, fx_rms) = stat(|f| f.fx_n_per_m);
+    let (fz_mean, fz_rms) = stat(|f| f.fz_n_per_m);
+    let metrics = RecoatMetrics {
+        packing_fraction_mean: phi,
+        packing_fraction_std: phi_std,
+        roughness_um: h_std * 1e6,
+        mean_height_um: h_mean * 1e6,
+        coverage,
+        fx_mean_n_per_m: fx_mean,
+        fx_rms_n_per_m: fx_rms,
+        fz_mean_n_per_m: fz_mean,
+        fz_rms_n_per_m: fz_rms,
+        particles: sim.len(),
+        particles_in_layer: in_layer,
+        d_min_um: dmin * 1e6,
+        d_max_um: dmax * 1e6,
+        dt_s: dt,
+        steps: sim.steps(),
+        simulated_s: sim.time_s(),
+        wall_time_s: wall_start.elapsed().as_secs_f64(),
+        stage_times: sim.stage_times(),
+    };
+    Ok(RecoatResult {
+        params: *params,
+        metrics,
+        packing_bins: bins,
+        series,
+    })
+}

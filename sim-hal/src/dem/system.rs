@@ -1,0 +1,687 @@
+//! The particle system and its integrator: compact per-particle arrays,
+//! walls, the Verlet list with per-pair spring histories, and the step
+//! pipeline (kick–drift, neighbour rebuild, forces, kick) run in parallel
+//! over fixed chunks of particles.
+//!
+//! Chunks depend only on the particle count and every sum is taken in a
+//! fixed order, so results are bit-identical for any number of threads.
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::contact::{ContactModel, ContactState, add, cross, dot, scale, sub};
+use super::geometry::Wall;
+use super::neighbors::{Domain, NeighborList};
+
+/// Settings of a [`Simulation`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimConfig {
+    /// Box and periodicity.
+    pub domain: Domain,
+    /// Gravitational acceleration, m/s².
+    pub gravity_m_s2: [f64; 3],
+    /// Contact model.
+    pub contact: ContactModel,
+    /// Time step, s.
+    pub dt_s: f64,
+    /// Verlet skin, m.
+    pub skin_m: f64,
+    /// Worker threads (0: one per core).
+    pub threads: usize,
+}
+
+/// Wall-clock time spent in each stage, s.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StageTimes {
+    /// Contact forces (pairs and walls).
+    pub force_s: f64,
+    /// Neighbour-list checks and rebuilds, with history transfer.
+    pub neighbor_s: f64,
+    /// Integration (both half kicks and the drift).
+    pub integrate_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Accum {
+    f: [f64; 3],
+    t: [f64; 3],
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Spill {
+    j: u32,
+    f: [f64; 3],
+    t: [f64; 3],
+}
+
+/// Particles, walls and the pipeline's buffers.
+pub struct Simulation {
+    cfg: SimConfig,
+    pool: rayon::ThreadPool,
+    pos: Vec<[f64; 3]>,
+    vel: Vec<[f64; 3]>,
+    omega: Vec<[f64; 3]>,
+    vpred: Vec<[f64; 3]>,
+    wpred: Vec<[f64; 3]>,
+    acc: Vec<Accum>,
+    radius: Vec<f64>,
+    mass: Vec<f64>,
+    inv_mass: Vec<f64>,
+    inv_inertia: Vec<f64>,
+    ext_force: Vec<[f64; 3]>,
+    fixed: Vec<bool>,
+    active: Vec<bool>,
+    density: f64,
+    walls: Vec<Wall>,
+    wall_hist: Vec<[f64; 6]>,
+    wall_force: Vec<[f64; 3]>,
+    nlist: NeighborList,
+    pair_hist: Vec<[f64; 6]>,
+    pair_hist_new: Vec<[f64; 6]>,
+    old_offsets: Vec<u32>,
+    old_neighbors: Vec<u32>,
+    spills: Vec<Vec<Spill>>,
+    spill_max_j: Vec<u32>,
+    chunk_wall_force: Vec<Vec<[f64; 3]>>,
+    chunk_disp2: Vec<f64>,
+    dirty: bool,
+    forces_valid: bool,
+    time_s: f64,
+    steps: u64,
+    times: StageTimes,
+}
+
+/// Particles per chunk for `n` particles (depends on `n` only).
+fn chunk_len(n: usize) -> usize {
+    let chunks = (n / 256).clamp(1, 64);
+    n.div_ceil(chunks).max(1)
+}
+
+impl Simulation {
+    /// An empty system of particles of material density `density_kg_m3`.
+    ///
+    /// # Panics
+    /// If the thread pool cannot be created.
+    pub fn new(cfg: SimConfig, density_kg_m3: f64) -> Self {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.threads)
+            .build()
+            .expect("thread pool");
+        Self {
+            cfg,
+            pool,
+            pos: Vec::new(),
+            vel: Vec::new(),
+            omega: Vec::new(),
+            vpred: Vec::new(),
+            wpred: Vec::new(),
+            acc: Vec::new(),
+            radius: Vec::new(),
+            mass: Vec::new(),
+            inv_mass: Vec::new(),
+            inv_inertia: Vec::new(),
+            ext_force: Vec::new(),
+            fixed: Vec::new(),
+            active: Vec::new(),
+            density: density_kg_m3,
+            walls: Vec::new(),
+            wall_hist: Vec::new(),
+            wall_force: Vec::new(),
+            nlist: NeighborList::new(cfg.skin_m),
+            pair_hist: Vec::new(),
+            pair_hist_new: Vec::new(),
+            old_offsets: Vec::new(),
+            old_neighbors: Vec::new(),
+            spills: Vec::new(),
+            spill_max_j: Vec::new(),
+            chunk_wall_force: Vec::new(),
+            chunk_disp2: Vec::new(),
+            dirty: true,
+            forces_valid: false,
+            time_s: 0.0,
+            steps: 0,
+            times: StageTimes::default(),
+        }
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+
+    /// Adds a sphere at rest and returns its index.
+    pub fn add_particle(&mut self, pos_m: [f64; 3], radius_m: f64) -> usize {
+        let m = self.density * 4.0 / 3.0 * std::f64::consts::PI * radius_m.powi(3);
+        self.pos.push(pos_m);
+        self.vel.push([0.0; 3]);
+        self.omega.push([0.0; 3]);
+        self.vpred.push([0.0; 3]);
+        self.wpred.push([0.0; 3]);
+        self.acc.push(Accum::default());
+        self.radius.push(radius_m);
+        self.mass.push(m);
+        self.inv_mass.push(1.0 / m);
+        self.inv_inertia.push(1.0 / (0.4 * m * radius_m * radius_m));
+        self.ext_force.push([0.0; 3]);
+        self.fixed.push(false);
+        self.active.push(true);
+        let nw = self.walls.len();
+        self.wall_hist.extend(std::iter::repeat_n([0.0; 6], nw));
+        self.dirty = true;
+        self.forces_valid = false;
+        self.pos.len() - 1
+    }
+
+    /// Adds a wall and returns its index.
+    pub fn add_wall(&mut self, wall: Wall) -> usize {
+        let nw = self.walls.len();
+        let n = self.pos.len();
+        let mut h = Vec::with_capacity(n * (nw + 1));
+        for i in 0..n {
+            h.extend_from_slice(&self.wall_hist[i * nw..(i + 1) * nw]);
+            h.push([0.0; 6]);
+        }
+        self.wall_hist = h;
+        self.walls.push(wall);
+        self.wall_force.push([0.0; 3]);
+        self.forces_valid = false;
+        nw
+    }
+
+    /// Wall `w`.
+    pub fn wall(&self, w: usize) -> &Wall {
+        &self.walls[w]
+    }
+
+    /// Wall `w`, to change its velocity or position.
+    pub fn wall_mut(&mut self, w: usize) -> &mut Wall {
+        &mut self.walls[w]
+    }
+
+    /// Force the particles put on wall `w` in the last force evaluation, N.
+    pub fn wall_force_n(&self, w: usize) -> [f64; 3] {
+        self.wall_force[w]
+    }
+
+    /// Sets a particle's velocity, m/s.
+    pub fn set_velocity(&mut self, i: usize, v_m_s: [f64; 3]) {
+        self.vel[i] = v_m_s;
+    }
+
+    /// Sets a particle's angular velocity, rad/s.
+    pub fn set_angular_velocity(&mut self, i: usize, w_rad_s: [f64; 3]) {
+        self.omega[i] = w_rad_s;
+    }
+
+    /// Moves a particle, m.
+    pub fn set_position(&mut self, i: usize, pos_m: [f64; 3]) {
+        self.pos[i] = pos_m;
+        self.dirty = true;
+        self.forces_valid = false;
+    }
+
+    /// A fixed particle moves at its set velocity whatever the forces.
+    pub fn set_fixed(&mut self, i: usize, fixed: bool) {
+        self.fixed[i] = fixed;
+    }
+
+    /// A constant external force on a particle, N (besides gravity).
+    pub fn set_external_force(&mut self, i: usize, f_n: [f64; 3]) {
+        self.ext_force[i] = f_n;
+    }
+
+    /// Takes a particle out of the simulation (it keeps its last state).
+    pub fn deactivate(&mut self, i: usize) {
+        if self.active[i] {
+            self.active[i] = false;
+            self.acc[i] = Accum::default();
+            self.dirty = true;
+        }
+    }
+
+    /// Number of particles, active or not.
+    pub fn len(&self) -> usize {
+        self.pos.len()
+    }
+
+    /// Whether there are no particles.
+    pub fn is_empty(&self) -> bool {
+        self.pos.is_empty()
+    }
+
+    /// Positions, m.
+    pub fn positions(&self) -> &[[f64; 3]] {
+        &self.pos
+    }
+    /// Velocities, m/s.
+    pub fn velocities(&self) -> &[[f64; 3]] {
+        &self.vel
+    }
+    /// Angular velocities, rad/s.
+    pub fn angular_velocities(&self) -> &[[f64; 3]] {
+        &self.omega
+    }
+    /// Radii, m.
+    pub fn radii(&self) -> &[f64] {
+        &self.radius
+    }
+    /// Masses, kg.
+    pub fn masses(&self) -> &[f64] {
+        &self.mass
+    }
+    /// Which particles take part.
+    pub fn active(&self) -> &[bool] {
+        &self.active
+    }
+    /// Contact force on particle `i` (pairs and walls, no gravity) from
+    /// the last force evaluation, N.
+    pub fn contact_force_n(&self, i: usize) -> [f64; 3] {
+        self.acc[i].f
+    }
+    /// Simulated time, s.
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+    /// Time step, s.
+    pub fn dt_s(&self) -> f64 {
+        self.cfg.dt_s
+    }
+    /// Steps taken.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+    /// Time spent per stage so far.
+    pub fn stage_times(&self) -> StageTimes {
+        self.times
+    }
+    /// Neighbour-list builds so far.
+    pub fn neighbor_builds(&self) -> u64 {
+        self.nlist.builds()
+    }
+    /// Listed candidate pairs.
+    pub fn neighbor_pairs(&self) -> usize {
+        self.nlist.len()
+    }
+    /// Translational kinetic energy of the active, free particles, J.
+    pub fn kinetic_energy_j(&self) -> f64 {
+        (0..self.len())
+            .filter(|&i| self.active[i] && !self.fixed[i])
+            .map(|i| 0.5 * self.mass[i] * dot(self.vel[i], self.vel[i]))
+            .sum()
+    }
+    /// Largest speed of an active, free particle, m/s.
+    pub fn max_speed_m_s(&self) -> f64 {
+        (0..self.len())
+            .filter(|&i| self.active[i] && !self.fixed[i])
+            .map(|i| dot(self.vel[i], self.vel[i]))
+            .fold(0.0, f64::max)
+            .sqrt()
+    }
+
+    /// Advances `n` steps.
+    pub fn run(&mut self, n: u64) {
+        for _ in 0..n {
+            self.step();
+        }
+    }
+
+    /// Advances one step of velocity Verlet: half kick and drift with the
+    /// old forces, walls move, forces at the new positions (dampers and
+    /// springs see the velocity predicted at the end of the step), second
+    /// half kick.
+    pub fn step(&mut self) {
+        if !self.forces_valid {
+            self.vpred.clone_from(&self.vel);
+            self.wpred.clone_from(&self.omega);
+            self.rebuild_if_needed(true);
+            self.compute_forces();
+            self.finish_forces(false);
+            self.forces_valid = true;
+        }
+        let t0 = Instant::now();
+        self.kick_drift();
+        let dt = self.cfg.dt_s;
+        for w in &mut self.walls {
+            w.advance(dt);
+        }
+        let t1 = Instant::now();
+        self.rebuild_if_needed(false);
+        let t2 = Instant::now();
+        self.compute_forces();
+        let t3 = Instant::now();
+        self.finish_forces(true);
+        let t4 = Instant::now();
+        self.times.integrate_s += (t1 - t0).as_secs_f64() + (t4 - t3).as_secs_f64();
+        self.times.neighbor_s += (t2 - t1).as_secs_f64();
+        self.times.force_s += (t3 - t2).as_secs_f64();
+        self.time_s += dt;
+        self.steps += 1;
+    }
+
+    fn rebuild_if_needed(&mut self, force: bool) {
+        let lim = 0.25 * self.cfg.skin_m * self.cfg.skin_m;
+        let moved = self.chunk_disp2.iter().any(|&d| d > lim);
+        if !(force || self.dirty || moved) {
+            return;
+        }
+        let range = self.cfg.contact.adhesion_cutoff_m;
+        self.old_offsets.clone_from(&self.nlist.offsets);
+        self.old_neighbors.clone_from(&self.nlist.neighbors);
+        self.nlist
+            .build(&self.cfg.domain, &self.pos, &self.radius, &self.active, range);
+        let new_len = self.nlist.neighbors.len();
+        self.pair_hist_new.clear();
+        self.pair_hist_new.resize(new_len, [0.0; 6]);
+        let n_old = self.old_offsets.len().saturating_sub(1);
+        for i in 0..self.pos.len().min(n_old) {
+            let (a0, a1) = (self.old_offsets[i] as usize, self.old_offsets[i + 1] as usize);
+            if a0 == a1 {
+                continue;
+            }
+            let (b0, b1) = (
+                self.nlist.offsets[i] as usize,
+                self.nlist.offsets[i + 1] as usize,
+            );
+            let (mut a, mut b) = (a0, b0);
+            while a < a1 && b < b1 {
+                let (ja, jb) = (self.old_neighbors[a], self.nlist.neighbors[b]);
+                if ja == jb {
+                    self.pair_hist_new[b] = self.pair_hist[a];
+                    a += 1;
+                    b += 1;
+                } else if ja < jb {
+                    a += 1;
+                } else {
+                    b += 1;
+                }
+            }
+        }
+        std::mem::swap(&mut self.pair_hist, &mut self.pair_hist_new);
+        self.dirty = false;
+        self.chunk_disp2.iter_mut().for_each(|d| *d = 0.0);
+    }
+
+    fn kick_drift(&mut self) {
+        let n = self.pos.len();
+        let cl = chunk_len(n);
+        let chunks = n.div_ceil(cl);
+        self.chunk_disp2.resize(chunks, 0.0);
+        let dt = self.cfg.dt_s;
+        let g = self.cfg.gravity_m_s2;
+        let domain = self.cfg.domain;
+        let nlist = &self.nlist;
+        let (inv_mass, inv_inertia, ext, fixed, active, acc) = (
+            &self.inv_mass,
+            &self.inv_inertia,
+            &self.ext_force,
+            &self.fixed,
+            &self.active,
+            &self.acc,
+        );
+        let pos = &mut self.pos;
+        let vel = &mut self.vel;
+        let omega = &mut self.omega;
+        let vpred = &mut self.vpred;
+        let wpred = &mut self.wpred;
+        let disp = &mut self.chunk_disp2;
+        self.pool.install(|| {
+            pos.par_chunks_mut(cl)
+                .zip(vel.par_chunks_mut(cl))
+                .zip(omega.par_chunks_mut(cl))
+                .zip(vpred.par_chunks_mut(cl))
+                .zip(wpred.par_chunks_mut(cl))
+                .zip(disp.par_iter_mut())
+                .enumerate()
+                .for_each(|(c, (((((p, v), w), vp), wp), d2))| {
+                    let lo = c * cl;
+                    let mut worst = 0.0f64;
+                    for k in 0..p.len() {
+                        let i = lo + k;
+                        if !active[i] {
+                            continue;
+                        }
+                        if fixed[i] {
+                            p[k] = add(p[k], scale(v[k], dt));
+                            vp[k] = v[k];
+                            wp[k] = w[k];
+                        } else {
+                            let a = add(scale(add(acc[i].f, ext[i]), inv_mass[i]), g);
+                            let al = scale(acc[i].t, inv_inertia[i]);
+                            let vh = add(v[k], scale(a, 0.5 * dt));
+                            let wh = add(w[k], scale(al, 0.5 * dt));
+                            p[k] = add(p[k], scale(vh, dt));
+                            v[k] = vh;
+                            w[k] = wh;
+                            vp[k] = add(vh, scale(a, 0.5 * dt));
+                            wp[k] = add(wh, scale(al, 0.5 * dt));
+                        }
+                        domain.wrap(&mut p[k]);
+                        worst = worst.max(nlist.displacement2(&domain, i, p[k]));
+                    }
+                    *d2 = d2.max(worst);
+                });
+        });
+    }
+
+    fn compute_forces(&mut self) {
+        let n = self.pos.len();
+        let cl = chunk_len(n);
+        let chunks = n.div_ceil(cl);
+        let nw = self.walls.len();
+        if self.spills.len() < chunks {
+            self.spills.resize_with(chunks, Vec::new);
+            self.spill_max_j.resize(chunks, 0);
+            self.chunk_wall_force.resize_with(chunks, Vec::new);
+        }
+        let dt = self.cfg.dt_s;
+        let domain = self.cfg.domain;
+        let model = self.cfg.contact;
+        let reach_extra = model.adhesion_cutoff_m;
+        let (pos, vpred, wpred, radius, mass, active, walls) = (
+            &self.pos,
+            &self.vpred,
+            &self.wpred,
+            &self.radius,
+            &self.mass,
+            &self.active,
+            &self.walls,
+        );
+        let offsets = &self.nlist.offsets;
+        let neighbors = &self.nlist.neighbors;
+        // Split the per-chunk mutable state.
+        struct Work<'a> {
+            lo: usize,
+            acc: &'a mut [Accum],
+            hist: &'a mut [[f64; 6]],
+            whist: &'a mut [[f64; 6]],
+            spill: &'a mut Vec<Spill>,
+            max_j: &'a mut u32,
+            wforce: &'a mut Vec<[f64; 3]>,
+        }
+        let mut work: Vec<Work> = Vec::with_capacity(chunks);
+        {
+            let mut acc = &mut self.acc[..];
+            let mut hist = &mut self.pair_hist[..];
+            let mut whist = &mut self.wall_hist[..];
+            let mut spills = self.spills.iter_mut();
+            let mut maxj = self.spill_max_j.iter_mut();
+            let mut wf = self.chunk_wall_force.iter_mut();
+            for c in 0..chunks {
+                let lo = c * cl;
+                let hi = ((c + 1) * cl).min(n);
+                let (a, ar) = std::mem::take(&mut acc).split_at_mut(hi - lo);
+                acc = ar;
+                let pairs = (offsets[hi] - offsets[lo]) as usize;
+                let (h, hr) = std::mem::take(&mut hist).split_at_mut(pairs);
+                hist = hr;
+                let (wh, whr) = std::mem::take(&mut whist).split_at_mut((hi - lo) * nw);
+                whist = whr;
+                work.push(Work {
+                    lo,
+                    acc: a,
+                    hist: h,
+                    whist: wh,
+                    spill: spills.next().expect("spill per chunk"),
+                    max_j: maxj.next().expect("max per chunk"),
+                    wforce: wf.next().expect("wall force per chunk"),
+                });
+            }
+        }
+        self.pool.install(|| {
+            work.par_iter_mut().for_each(|w| {
+                let lo = w.lo;
+                let hi = lo + w.acc.len();
+                let base = offsets[lo] as usize;
+                w.spill.clear();
+                *w.max_j = 0;
+                w.wforce.clear();
+                w.wforce.resize(nw, [0.0; 3]);
+                w.acc.iter_mut().for_each(|a| *a = Accum::default());
+                for i in lo..hi {
+                    if !active[i] {
+                        continue;
+                    }
+                    let (pi, vi, wi, ri, mi) = (pos[i], vpred[i], wpred[i], radius[i], mass[i]);
+                    let mut fi = [0.0; 3];
+                    let mut ti = [0.0; 3];
+                    let (r0, r1) = (offsets[i] as usize, offsets[i + 1] as usize);
+                    for k in r0..r1 {
+                        let j = neighbors[k] as usize;
+                        let h = &mut w.hist[k - base];
+                        let rj = radius[j];
+                        let d = domain.delta(pi, pos[j]);
+                        let dist2 = dot(d, d);
+                        let reach = ri + rj + reach_extra;
+                        if dist2 >= reach * reach {
+                            *h = [0.0; 6];
+                            continue;
+                        }
+                        let dist = dist2.sqrt();
+                        let nrm = scale(d, 1.0 / dist);
+                        let (vj, wj) = (vpred[j], wpred[j]);
+                        let spin = add(scale(wi, ri), scale(wj, rj));
+                        let v_rel = sub(sub(vi, vj), cross(spin, nrm));
+                        let mj = mass[j];
+                        let st = ContactState {
+                            n: nrm,
+                            overlap_m: ri + rj - dist,
+                            v_rel,
+                            omega_rel: sub(wi, wj),
+                            r_star_m: ri * rj / (ri + rj),
+                            m_star_kg: mi * mj / (mi + mj),
+                        };
+                        let cf = model.interact(&model.particle, &st, h, dt);
+                        fi = add(fi, cf.force);
+                        ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
+                        let fj = scale(cf.force, -1.0);
+                        let tj = sub(scale(cf.lever, -rj), cf.rolling_torque);
+                        if j < hi {
+                            let a = &mut w.acc[j - lo];
+                            a.f = add(a.f, fj);
+                            a.t = add(a.t, tj);
+                        } else {
+                            w.spill.push(Spill {
+                                j: j as u32,
+                                f: fj,
+                                t: tj,
+                            });
+                            *w.max_j = (*w.max_j).max(j as u32);
+                        }
+                    }
+                    for (wk, wall) in walls.iter().enumerate() {
+                        let h = &mut w.whist[(i - lo) * nw + wk];
+                        let (dist, nrm) = wall.distance(pi);
+                        let overlap = ri - dist;
+                        if overlap <= -reach_extra {
+                            *h = [0.0; 6];
+                            continue;
+                        }
+                        let v_rel = sub(sub(vi, wall.velocity_m_s), cross(scale(wi, ri), nrm));
+                        let st = ContactState {
+                            n: nrm,
+                            overlap_m: overlap,
+                            v_rel,
+                            omega_rel: wi,
+                            r_star_m: ri,
+                            m_star_kg: mi,
+                        };
+                        let cf = model.interact(&model.wall, &st, h, dt);
+                        fi = add(fi, cf.force);
+                        ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
+                        w.wforce[wk] = sub(w.wforce[wk], cf.force);
+                    }
+                    let a = &mut w.acc[i - lo];
+                    a.f = add(a.f, fi);
+                    a.t = add(a.t, ti);
+                }
+            });
+        });
+        drop(work);
+        for f in self.wall_force.iter_mut() {
+            *f = [0.0; 3];
+        }
+        for c in 0..chunks {
+            for (wk, f) in self.chunk_wall_force[c].iter().enumerate() {
+                self.wall_force[wk] = add(self.wall_force[wk], *f);
+            }
+        }
+    }
+
+    /// Adds the forces that crossed chunk boundaries, then (if `kick`) the
+    /// second half kick.
+    fn finish_forces(&mut self, kick: bool) {
+        let n = self.pos.len();
+        let cl = chunk_len(n);
+        let chunks = n.div_ceil(cl);
+        let dt = self.cfg.dt_s;
+        let g = self.cfg.gravity_m_s2;
+        let (spills, max_j) = (&self.spills, &self.spill_max_j);
+        let (inv_mass, inv_inertia, ext, fixed, active) = (
+            &self.inv_mass,
+            &self.inv_inertia,
+            &self.ext_force,
+            &self.fixed,
+            &self.active,
+        );
+        let acc = &mut self.acc;
+        let vel = &mut self.vel;
+        let omega = &mut self.omega;
+        self.pool.install(|| {
+            acc.par_chunks_mut(cl)
+                .zip(vel.par_chunks_mut(cl))
+                .zip(omega.par_chunks_mut(cl))
+                .enumerate()
+                .for_each(|(t, ((a, v), w))| {
+                    let lo = t * cl;
+                    let hi = lo + a.len();
+                    for k in 0..t.min(chunks) {
+                        if (max_j[k] as usize) < lo {
+                            continue;
+                        }
+                        for s in &spills[k] {
+                            let j = s.j as usize;
+                            if j >= lo && j < hi {
+                                let e = &mut a[j - lo];
+                                e.f = add(e.f, s.f);
+                                e.t = add(e.t, s.t);
+                            }
+                        }
+                    }
+                    if !kick {
+                        return;
+                    }
+                    for k in 0..a.len() {
+                        let i = lo + k;
+                        if !active[i] || fixed[i] {
+                            continue;
+                        }
+                        let acc_lin = add(scale(add(a[k].f, ext[i]), inv_mass[i]), g);
+                        v[k] = add(v[k], scale(acc_lin, 0.5 * dt));
+                        w[k] = add(w[k], scale(a[k].t, 0.5 * dt * inv_inertia[i]));
+                    }
+                });
+        });
+    }
+}
