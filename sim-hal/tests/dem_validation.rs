@@ -31,7 +31,12 @@ fn open_domain() -> Domain {
 /// A simulation with the contact model referred to two spheres of radius
 /// R, a time step of `1/steps_per_contact` of the shortest contact, no
 /// gravity unless given.
-fn sim_with(p: &ContactParams, steps_per_contact: f64, gravity: [f64; 3], domain: Domain) -> Simulation {
+fn sim_with(
+    p: &ContactParams,
+    steps_per_contact: f64,
+    gravity: [f64; 3],
+    domain: Domain,
+) -> Simulation {
     let model = ContactModel::new(p, R, mass(R));
     let tc = model.contact_time_s(0.5 * mass(R), 0.5 * R);
     Simulation::new(
@@ -88,7 +93,10 @@ fn impact(p: &ContactParams, v: f64) -> (f64, f64) {
         sim.step();
     }
     let v_after = sim.velocities()[b][0] - sim.velocities()[a][0];
-    (v_after / v, t_out.expect("separated") - t_in.expect("touched"))
+    (
+        v_after / v,
+        t_out.expect("separated") - t_in.expect("touched"),
+    )
 }
 
 #[test]
@@ -127,7 +135,10 @@ fn hertz_impact_restitution_is_velocity_independent_and_contact_time_analytic() 
         let (e_meas, tc) = impact(&p, v);
         let exact = contact::hertz_contact_time_s(model.stiffness, 0.5 * R, 0.5 * mass(R), v);
         eprintln!("hertz v = {v}: t_c {tc:e} vs {exact:e}, e {e_meas}");
-        assert!((tc - exact).abs() < 0.01 * exact, "v = {v}: {tc} vs {exact}");
+        assert!(
+            (tc - exact).abs() < 0.01 * exact,
+            "v = {v}: {tc} vs {exact}"
+        );
         assert!((e_meas - 1.0).abs() < 0.01, "elastic: {e_meas}");
     }
 }
@@ -163,7 +174,10 @@ fn pull_off_force_is_dmt() {
     }
     let f = released.expect("separates");
     eprintln!("pull-off {f:e} N vs {f_po:e} N");
-    assert!((f - f_po).abs() < 0.01 * f_po, "pulled off at {f} N, DMT {f_po} N");
+    assert!(
+        (f - f_po).abs() < 0.01 * f_po,
+        "pulled off at {f} N, DMT {f_po} N"
+    );
 }
 
 #[test]
@@ -246,14 +260,20 @@ fn incline_slides_above_three_and_a_half_mu_and_rolls_below() {
     let th = (0.95 * 3.5 * mu).atan();
     // Rolling: v = (5/7) g sin θ t (within 2 %), no slip (< 1 % of v).
     let v_roll = 5.0 / 7.0 * 9.81 * th.sin() * t;
-    assert!((v - v_roll).abs() < 0.02 * v_roll, "rolling {v} vs {v_roll}");
+    assert!(
+        (v - v_roll).abs() < 0.02 * v_roll,
+        "rolling {v} vs {v_roll}"
+    );
     assert!(slip.abs() < 0.01 * v, "slip {slip} at v {v}");
     let (_, slip, v) = incline(&p, 1.05 * 3.5 * mu, t);
     eprintln!("incline 1.05: slip {slip:e} v {v:e}");
     let th = (1.05 * 3.5 * mu).atan();
     // Sliding: v = g (sin θ − μ cos θ) t (within 2 %), and it slips.
     let v_slide = 9.81 * (th.sin() - mu * th.cos()) * t;
-    assert!((v - v_slide).abs() < 0.02 * v_slide, "sliding {v} vs {v_slide}");
+    assert!(
+        (v - v_slide).abs() < 0.02 * v_slide,
+        "sliding {v} vs {v_slide}"
+    );
     assert!(slip > 0.02 * v, "slip {slip} at v {v}");
 }
 
@@ -316,7 +336,14 @@ fn poured_packing(friction: f64, seed: u64) -> f64 {
     let mut sim = scenario::powder_simulation(&p, &numerics, &psd, RHO, domain);
     sim.add_wall(Wall::floor(0.0));
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let n = scenario::fill_box(&mut sim, &mut rng, &psd, [0.0, 0.0, 0.0], [lx, ly, h], 0.3 * lx * ly * h);
+    let n = scenario::fill_box(
+        &mut sim,
+        &mut rng,
+        &psd,
+        [0.0, 0.0, 0.0],
+        [lx, ly, h],
+        0.3 * lx * ly * h,
+    );
     assert!(n > 1000, "{n} placed");
     let dt = sim.dt_s();
     let max = (60e-3 / dt) as u64;
@@ -331,7 +358,9 @@ fn poured_packing(friction: f64, seed: u64) -> f64 {
     let vol: f64 = sim
         .positions()
         .iter()
-        .map(|q| sim_hal::dem::metrics::sphere_volume_in_box(q[0], q[2], 0.5 * d, -1.0, 1.0, z0, z1))
+        .map(|q| {
+            sim_hal::dem::metrics::sphere_volume_in_box(q[0], q[2], 0.5 * d, -1.0, 1.0, z0, z1)
+        })
         .sum();
     vol / (lx * ly * (z1 - z0))
 }

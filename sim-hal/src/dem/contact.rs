@@ -110,7 +110,10 @@ impl ContactParams {
             ("surface_energy_ratio", self.surface_energy_ratio),
             ("wall_surface_energy_ratio", self.wall_surface_energy_ratio),
             ("adhesion_range_rel", self.adhesion_range_rel),
-            ("tangential_stiffness_ratio", self.tangential_stiffness_ratio),
+            (
+                "tangential_stiffness_ratio",
+                self.tangential_stiffness_ratio,
+            ),
             ("rolling_stiffness_ratio", self.rolling_stiffness_ratio),
         ] {
             check(name, v, v >= 0.0, "≥ 0")?;
@@ -274,7 +277,8 @@ impl ContactModel {
             damping,
             kt_ratio: p.tangential_stiffness_ratio,
             kr_ratio: p.rolling_stiffness_ratio,
-            adhesion_cutoff_m: if p.surface_energy_ratio > 0.0 || p.wall_surface_energy_ratio > 0.0 {
+            adhesion_cutoff_m: if p.surface_energy_ratio > 0.0 || p.wall_surface_energy_ratio > 0.0
+            {
                 p.adhesion_range_rel * ref_radius_m
             } else {
                 0.0
@@ -297,7 +301,9 @@ impl ContactModel {
     /// radius `r_star_m` (Hertz: at the designed velocity), s.
     pub fn contact_time_s(&self, m_star_kg: f64, r_star_m: f64) -> f64 {
         match self.law {
-            NormalLaw::LinearSpring => linear_contact_time_s(self.stiffness, m_star_kg, self.damping),
+            NormalLaw::LinearSpring => {
+                linear_contact_time_s(self.stiffness, m_star_kg, self.damping)
+            }
             NormalLaw::Hertz => {
                 hertz_contact_time_s(self.stiffness, r_star_m, m_star_kg, self.max_velocity_m_s)
             }
@@ -361,7 +367,13 @@ impl ContactModel {
     /// displacement (0..3) and rolling displacement (3..6), m; it is reset
     /// when the surfaces separate.
     #[inline]
-    pub fn interact(&self, inter: &Interaction, c: &ContactState, hist: &mut [f64; 6], dt: f64) -> ContactForce {
+    pub fn interact(
+        &self,
+        inter: &Interaction,
+        c: &ContactState,
+        hist: &mut [f64; 6],
+        dt: f64,
+    ) -> ContactForce {
         let n = c.n;
         let delta = c.overlap_m;
         if delta <= 0.0 {
@@ -545,7 +557,10 @@ mod tests {
         let lim = 0.5 * (fel + fpo);
         assert!((last.force[0].abs() - lim).abs() < 1e-9 * lim);
         assert!(last.force[0] < 0.0, "friction opposes the slip");
-        let sep = ContactState { overlap_m: -1.0, ..c };
+        let sep = ContactState {
+            overlap_m: -1.0,
+            ..c
+        };
         m.interact(&m.particle, &sep, &mut h, 1e-7);
         assert_eq!(h, [0.0; 6]);
     }

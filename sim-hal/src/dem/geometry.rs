@@ -83,7 +83,9 @@ impl Wall {
                 z_max,
                 corner_m,
             } => {
-                let r = corner_m.min(0.5 * (x_max - x_min)).min(0.5 * (z_max - z_min));
+                let r = corner_m
+                    .min(0.5 * (x_max - x_min))
+                    .min(0.5 * (z_max - z_min));
                 let cx = q[0].clamp(x_min + r, x_max - r);
                 let cz = q[2].clamp(z_min + r, z_max - r);
                 let (dx, dz) = (q[0] - cx, q[2] - cz);

@@ -54,6 +54,10 @@ pub fn sphere_volume_in_box(x: f64, z: f64, r: f64, x0: f64, x1: f64, z0: f64, z
 
 /// Packing fraction in bins along x of a layer z ∈ [z0, z1] over the
 /// periodic width `width_m`, between x0 and x0 + bins · bin_m.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "the particle arrays and the grid, all plain numbers"
+)]
 pub fn packing_bins(
     pos: &[[f64; 3]],
     radius: &[f64],
@@ -104,6 +108,10 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
 /// Surface height map over x ∈ [x0, x1] and the periodic width: at each
 /// grid node the top of the highest sphere above it, or `floor_z` where
 /// none is. Row-major in x, `ny` nodes across y.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "the particle arrays and the grid, all plain numbers"
+)]
 pub fn height_map(
     pos: &[[f64; 3]],
     radius: &[f64],
@@ -155,7 +163,12 @@ pub fn height_map(
 /// line through each flank, from `edge_m` inside the platform edges up to
 /// 85 % of the peak height, averaged over both flanks. `profile` holds
 /// (x, height) pairs sorted by x. Returns (mean, left, right).
-pub fn heap_angle_deg(profile: &[(f64, f64)], x_min: f64, x_max: f64, edge_m: f64) -> (f64, f64, f64) {
+pub fn heap_angle_deg(
+    profile: &[(f64, f64)],
+    x_min: f64,
+    x_max: f64,
+    edge_m: f64,
+) -> (f64, f64, f64) {
     let inside: Vec<(f64, f64)> = profile
         .iter()
         .copied()

@@ -28,7 +28,9 @@ pub mod system;
 
 pub use contact::{ContactParams, GAMMA0_J_M2, NormalLaw};
 pub use psd::SizeSpec;
-pub use recoat::{BladeGeometry, ForceSample, RecoatMetrics, RecoatParams, RecoatResult, run_recoat};
+pub use recoat::{
+    BladeGeometry, ForceSample, RecoatMetrics, RecoatParams, RecoatResult, run_recoat,
+};
 pub use repose::{ReposeParams, ReposeResult, run_repose};
 pub use scenario::{Numerics, ParamError, Phase, Progress};
 pub use system::{SimConfig, Simulation, StageTimes};

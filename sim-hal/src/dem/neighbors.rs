@@ -30,13 +30,13 @@ impl Domain {
     #[inline]
     pub fn delta(&self, a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
         let mut d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-        for k in 0..3 {
+        for (k, dk) in d.iter_mut().enumerate() {
             if self.periodic[k] {
                 let l = self.hi[k] - self.lo[k];
-                if d[k] > 0.5 * l {
-                    d[k] -= l;
-                } else if d[k] < -0.5 * l {
-                    d[k] += l;
+                if *dk > 0.5 * l {
+                    *dk -= l;
+                } else if *dk < -0.5 * l {
+                    *dk += l;
                 }
             }
         }
@@ -46,13 +46,13 @@ impl Domain {
     /// Wraps a position into the box along the periodic axes.
     #[inline]
     pub fn wrap(&self, p: &mut [f64; 3]) {
-        for k in 0..3 {
+        for (k, pk) in p.iter_mut().enumerate() {
             if self.periodic[k] {
                 let l = self.hi[k] - self.lo[k];
-                if p[k] >= self.hi[k] {
-                    p[k] -= l;
-                } else if p[k] < self.lo[k] {
-                    p[k] += l;
+                if *pk >= self.hi[k] {
+                    *pk -= l;
+                } else if *pk < self.lo[k] {
+                    *pk += l;
                 }
             }
         }

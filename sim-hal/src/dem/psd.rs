@@ -63,6 +63,17 @@ impl SizeSpec {
         mean_um: 72.0,
     };
 
+    /// The thesis powder named by its sieve range (`0-25`, `15-45`,
+    /// `45-106`) or by `fine`, `medium`, `coarse`; None for any other.
+    pub fn by_name(name: &str) -> Option<Self> {
+        match name.trim().to_ascii_lowercase().as_str() {
+            "0-25" | "fine" => Some(Self::FINE),
+            "15-45" | "medium" => Some(Self::MEDIUM),
+            "45-106" | "coarse" => Some(Self::COARSE),
+            _ => None,
+        }
+    }
+
     /// Checks the numbers.
     ///
     /// # Errors

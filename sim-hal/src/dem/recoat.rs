@@ -32,7 +32,7 @@ pub struct BladeGeometry {
 impl Default for BladeGeometry {
     fn default() -> Self {
         Self {
-            thickness_um: 200.0,
+            thickness_um: 50.0,
             edge_radius_um: 0.0,
         }
     }
@@ -286,7 +286,8 @@ pub fn run_recoat(
         hi: [x_end + 1.5 * heap_l + 1e-3, w, t + 1.5 * heap_h + dmax],
         periodic: [false, true, false],
     };
-    let mut sim = scenario::powder_simulation(&p.contact, &p.numerics, &psd, p.density_kg_m3, domain);
+    let mut sim =
+        scenario::powder_simulation(&p.contact, &p.numerics, &psd, p.density_kg_m3, domain);
     sim.add_wall(Wall::floor(0.0));
     sim.add_wall(Wall::fixed(Shape::Slab {
         x_min: domain.lo[0] - 1e-3,

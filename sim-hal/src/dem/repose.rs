@@ -89,7 +89,7 @@ impl ReposeParams {
             }
         }
         let psd = self.powder.fit();
-        if !(self.width_um >= 3.0 * psd.d_max_um) {
+        if !(self.width_um.is_finite() && self.width_um >= 3.0 * psd.d_max_um) {
             return Err(ParamError(format!(
                 "width_um must be at least 3 d_max = {:.0} µm, got {}",
                 3.0 * psd.d_max_um,
@@ -154,7 +154,8 @@ pub fn run_repose(
         hi: [0.5 * l + 4.0 * dmax, w, h + dmax],
         periodic: [false, true, false],
     };
-    let mut sim = scenario::powder_simulation(&p.contact, &p.numerics, &psd, p.density_kg_m3, domain);
+    let mut sim =
+        scenario::powder_simulation(&p.contact, &p.numerics, &psd, p.density_kg_m3, domain);
     sim.add_wall(Wall::fixed(Shape::Slab {
         x_min: -0.5 * l,
         x_max: 0.5 * l,

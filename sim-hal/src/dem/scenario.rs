@@ -130,9 +130,9 @@ pub fn powder_simulation(
 
 /// Fills the box [lo, hi] with non-overlapping spheres drawn from `psd`
 /// (by random sequential addition, largest first) up to a solid volume of
-/// `target_m3` or until no more fit; y wraps if the domain is periodic in
-/// y, and centres keep a radius from the other faces. Returns the number
-/// placed.
+/// `target_m3` or until no more fit. Along a periodic axis the box must
+/// span the period and positions wrap; along the others centres keep a
+/// radius from the faces. Returns the number placed.
 pub fn fill_box<R: Rng + ?Sized>(
     sim: &mut Simulation,
     rng: &mut R,
@@ -157,25 +157,38 @@ pub fn fill_box<R: Rng + ?Sized>(
     if dmax == 0.0 {
         return 0;
     }
-    // Hash grid of placed spheres, cell = d_max.
-    let nc = |k: usize| (((hi[k] - lo[k]) / dmax).ceil() as usize).max(1);
+    // Hash grid of placed spheres, cells at least d_max wide (along a
+    // periodic axis a whole number of them spans the period).
+    let nc = |k: usize| {
+        let cells = (hi[k] - lo[k]) / dmax;
+        let cells = if domain.periodic[k] {
+            cells.floor()
+        } else {
+            cells.ceil()
+        };
+        (cells as usize).max(1)
+    };
     let n = [nc(0), nc(1), nc(2)];
+    let size = [
+        ((hi[0] - lo[0]) / n[0] as f64).max(dmax),
+        ((hi[1] - lo[1]) / n[1] as f64).max(dmax),
+        ((hi[2] - lo[2]) / n[2] as f64).max(dmax),
+    ];
     let mut grid: Vec<Vec<(f64, f64, f64, f64)>> = vec![Vec::new(); n[0] * n[1] * n[2]];
     let cell = |p: [f64; 3]| -> [usize; 3] {
         let mut c = [0; 3];
         for k in 0..3 {
-            c[k] = (((p[k] - lo[k]) / dmax).floor().max(0.0) as usize).min(n[k] - 1);
+            c[k] = (((p[k] - lo[k]) / size[k]).floor().max(0.0) as usize).min(n[k] - 1);
         }
         c
     };
-    let wrap_y = domain.periodic[1];
     let mut placed: Vec<([f64; 3], f64)> = Vec::new();
     for d in diam {
         let r = 0.5 * d;
         for _attempt in 0..200 {
             let mut p = [0.0; 3];
             for k in 0..3 {
-                let (a, b) = if k == 1 && wrap_y {
+                let (a, b) = if domain.periodic[k] {
                     (lo[k], hi[k])
                 } else {
                     (lo[k] + r, hi[k] - r)
@@ -196,7 +209,7 @@ pub fn fill_box<R: Rng + ?Sized>(
                         for k in 0..3 {
                             let v = c[k] as isize + o[k];
                             if v < 0 || v >= n[k] as isize {
-                                if k == 1 && wrap_y {
+                                if domain.periodic[k] {
                                     cc[k] = v.rem_euclid(n[k] as isize) as usize;
                                 } else {
                                     cc[k] = usize::MAX;

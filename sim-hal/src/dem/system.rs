@@ -43,6 +43,22 @@ pub struct StageTimes {
     pub integrate_s: f64,
 }
 
+/// A chunk of a per-particle vector array.
+type Vecs<'a> = &'a mut [[f64; 3]];
+/// One chunk's share of the drift: index, (((((position, velocity),
+/// angular velocity), predicted velocity), predicted angular velocity),
+/// largest squared displacement).
+type DriftChunk<'a> = (
+    usize,
+    (
+        ((((Vecs<'a>, Vecs<'a>), Vecs<'a>), Vecs<'a>), Vecs<'a>),
+        &'a mut f64,
+    ),
+);
+/// One chunk's share of the force gather: index, ((accumulators,
+/// velocity), angular velocity).
+type KickChunk<'a> = (usize, ((&'a mut [Accum], Vecs<'a>), Vecs<'a>));
+
 #[derive(Debug, Clone, Copy, Default)]
 struct Accum {
     f: [f64; 3],
@@ -91,6 +107,14 @@ pub struct Simulation {
     time_s: f64,
     steps: u64,
     times: StageTimes,
+}
+
+/// Below this many particles the chunks run one after the other on the
+/// calling thread: waking the pool costs more than it saves.
+pub const PARALLEL_MIN_PARTICLES: usize = 3000;
+
+fn parallel(n: usize) -> bool {
+    n >= PARALLEL_MIN_PARTICLES
 }
 
 /// Particles per chunk for `n` particles (depends on `n` only).
@@ -369,14 +393,22 @@ impl Simulation {
         let range = self.cfg.contact.adhesion_cutoff_m;
         self.old_offsets.clone_from(&self.nlist.offsets);
         self.old_neighbors.clone_from(&self.nlist.neighbors);
-        self.nlist
-            .build(&self.cfg.domain, &self.pos, &self.radius, &self.active, range);
+        self.nlist.build(
+            &self.cfg.domain,
+            &self.pos,
+            &self.radius,
+            &self.active,
+            range,
+        );
         let new_len = self.nlist.neighbors.len();
         self.pair_hist_new.clear();
         self.pair_hist_new.resize(new_len, [0.0; 6]);
         let n_old = self.old_offsets.len().saturating_sub(1);
         for i in 0..self.pos.len().min(n_old) {
-            let (a0, a1) = (self.old_offsets[i] as usize, self.old_offsets[i + 1] as usize);
+            let (a0, a1) = (
+                self.old_offsets[i] as usize,
+                self.old_offsets[i + 1] as usize,
+            );
             if a0 == a1 {
                 continue;
             }
@@ -426,43 +458,49 @@ impl Simulation {
         let vpred = &mut self.vpred;
         let wpred = &mut self.wpred;
         let disp = &mut self.chunk_disp2;
-        self.pool.install(|| {
-            pos.par_chunks_mut(cl)
-                .zip(vel.par_chunks_mut(cl))
-                .zip(omega.par_chunks_mut(cl))
-                .zip(vpred.par_chunks_mut(cl))
-                .zip(wpred.par_chunks_mut(cl))
-                .zip(disp.par_iter_mut())
-                .enumerate()
-                .for_each(|(c, (((((p, v), w), vp), wp), d2))| {
-                    let lo = c * cl;
-                    let mut worst = 0.0f64;
-                    for k in 0..p.len() {
-                        let i = lo + k;
-                        if !active[i] {
-                            continue;
-                        }
-                        if fixed[i] {
-                            p[k] = add(p[k], scale(v[k], dt));
-                            vp[k] = v[k];
-                            wp[k] = w[k];
-                        } else {
-                            let a = add(scale(add(acc[i].f, ext[i]), inv_mass[i]), g);
-                            let al = scale(acc[i].t, inv_inertia[i]);
-                            let vh = add(v[k], scale(a, 0.5 * dt));
-                            let wh = add(w[k], scale(al, 0.5 * dt));
-                            p[k] = add(p[k], scale(vh, dt));
-                            v[k] = vh;
-                            w[k] = wh;
-                            vp[k] = add(vh, scale(a, 0.5 * dt));
-                            wp[k] = add(wh, scale(al, 0.5 * dt));
-                        }
-                        domain.wrap(&mut p[k]);
-                        worst = worst.max(nlist.displacement2(&domain, i, p[k]));
-                    }
-                    *d2 = d2.max(worst);
-                });
-        });
+        let mut work: Vec<_> = pos
+            .chunks_mut(cl)
+            .zip(vel.chunks_mut(cl))
+            .zip(omega.chunks_mut(cl))
+            .zip(vpred.chunks_mut(cl))
+            .zip(wpred.chunks_mut(cl))
+            .zip(disp.iter_mut())
+            .enumerate()
+            .collect();
+        let f = |item: &mut DriftChunk<'_>| {
+            let (c, (((((p, v), w), vp), wp), d2)) = item;
+            let lo = *c * cl;
+            let mut worst = 0.0f64;
+            for k in 0..p.len() {
+                let i = lo + k;
+                if !active[i] {
+                    continue;
+                }
+                if fixed[i] {
+                    p[k] = add(p[k], scale(v[k], dt));
+                    vp[k] = v[k];
+                    wp[k] = w[k];
+                } else {
+                    let a = add(scale(add(acc[i].f, ext[i]), inv_mass[i]), g);
+                    let al = scale(acc[i].t, inv_inertia[i]);
+                    let vh = add(v[k], scale(a, 0.5 * dt));
+                    let wh = add(w[k], scale(al, 0.5 * dt));
+                    p[k] = add(p[k], scale(vh, dt));
+                    v[k] = vh;
+                    w[k] = wh;
+                    vp[k] = add(vh, scale(a, 0.5 * dt));
+                    wp[k] = add(wh, scale(al, 0.5 * dt));
+                }
+                domain.wrap(&mut p[k]);
+                worst = worst.max(nlist.displacement2(&domain, i, p[k]));
+            }
+            **d2 = d2.max(worst);
+        };
+        if parallel(n) {
+            self.pool.install(|| work.par_iter_mut().for_each(f));
+        } else {
+            work.iter_mut().for_each(f);
+        }
     }
 
     fn compute_forces(&mut self) {
@@ -529,95 +567,98 @@ impl Simulation {
                 });
             }
         }
-        self.pool.install(|| {
-            work.par_iter_mut().for_each(|w| {
-                let lo = w.lo;
-                let hi = lo + w.acc.len();
-                let base = offsets[lo] as usize;
-                w.spill.clear();
-                *w.max_j = 0;
-                w.wforce.clear();
-                w.wforce.resize(nw, [0.0; 3]);
-                w.acc.iter_mut().for_each(|a| *a = Accum::default());
-                for i in lo..hi {
-                    if !active[i] {
+        let body = |w: &mut Work| {
+            let lo = w.lo;
+            let hi = lo + w.acc.len();
+            let base = offsets[lo] as usize;
+            w.spill.clear();
+            *w.max_j = 0;
+            w.wforce.clear();
+            w.wforce.resize(nw, [0.0; 3]);
+            w.acc.iter_mut().for_each(|a| *a = Accum::default());
+            for i in lo..hi {
+                if !active[i] {
+                    continue;
+                }
+                let (pi, vi, wi, ri, mi) = (pos[i], vpred[i], wpred[i], radius[i], mass[i]);
+                let mut fi = [0.0; 3];
+                let mut ti = [0.0; 3];
+                let (r0, r1) = (offsets[i] as usize, offsets[i + 1] as usize);
+                for (k, &j) in neighbors.iter().enumerate().take(r1).skip(r0) {
+                    let j = j as usize;
+                    let h = &mut w.hist[k - base];
+                    let rj = radius[j];
+                    let d = domain.delta(pi, pos[j]);
+                    let dist2 = dot(d, d);
+                    let reach = ri + rj + reach_extra;
+                    if dist2 >= reach * reach {
+                        *h = [0.0; 6];
                         continue;
                     }
-                    let (pi, vi, wi, ri, mi) = (pos[i], vpred[i], wpred[i], radius[i], mass[i]);
-                    let mut fi = [0.0; 3];
-                    let mut ti = [0.0; 3];
-                    let (r0, r1) = (offsets[i] as usize, offsets[i + 1] as usize);
-                    for k in r0..r1 {
-                        let j = neighbors[k] as usize;
-                        let h = &mut w.hist[k - base];
-                        let rj = radius[j];
-                        let d = domain.delta(pi, pos[j]);
-                        let dist2 = dot(d, d);
-                        let reach = ri + rj + reach_extra;
-                        if dist2 >= reach * reach {
-                            *h = [0.0; 6];
-                            continue;
-                        }
-                        let dist = dist2.sqrt();
-                        let nrm = scale(d, 1.0 / dist);
-                        let (vj, wj) = (vpred[j], wpred[j]);
-                        let spin = add(scale(wi, ri), scale(wj, rj));
-                        let v_rel = sub(sub(vi, vj), cross(spin, nrm));
-                        let mj = mass[j];
-                        let st = ContactState {
-                            n: nrm,
-                            overlap_m: ri + rj - dist,
-                            v_rel,
-                            omega_rel: sub(wi, wj),
-                            r_star_m: ri * rj / (ri + rj),
-                            m_star_kg: mi * mj / (mi + mj),
-                        };
-                        let cf = model.interact(&model.particle, &st, h, dt);
-                        fi = add(fi, cf.force);
-                        ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
-                        let fj = scale(cf.force, -1.0);
-                        let tj = sub(scale(cf.lever, -rj), cf.rolling_torque);
-                        if j < hi {
-                            let a = &mut w.acc[j - lo];
-                            a.f = add(a.f, fj);
-                            a.t = add(a.t, tj);
-                        } else {
-                            w.spill.push(Spill {
-                                j: j as u32,
-                                f: fj,
-                                t: tj,
-                            });
-                            *w.max_j = (*w.max_j).max(j as u32);
-                        }
+                    let dist = dist2.sqrt();
+                    let nrm = scale(d, 1.0 / dist);
+                    let (vj, wj) = (vpred[j], wpred[j]);
+                    let spin = add(scale(wi, ri), scale(wj, rj));
+                    let v_rel = sub(sub(vi, vj), cross(spin, nrm));
+                    let mj = mass[j];
+                    let st = ContactState {
+                        n: nrm,
+                        overlap_m: ri + rj - dist,
+                        v_rel,
+                        omega_rel: sub(wi, wj),
+                        r_star_m: ri * rj / (ri + rj),
+                        m_star_kg: mi * mj / (mi + mj),
+                    };
+                    let cf = model.interact(&model.particle, &st, h, dt);
+                    fi = add(fi, cf.force);
+                    ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
+                    let fj = scale(cf.force, -1.0);
+                    let tj = sub(scale(cf.lever, -rj), cf.rolling_torque);
+                    if j < hi {
+                        let a = &mut w.acc[j - lo];
+                        a.f = add(a.f, fj);
+                        a.t = add(a.t, tj);
+                    } else {
+                        w.spill.push(Spill {
+                            j: j as u32,
+                            f: fj,
+                            t: tj,
+                        });
+                        *w.max_j = (*w.max_j).max(j as u32);
                     }
-                    for (wk, wall) in walls.iter().enumerate() {
-                        let h = &mut w.whist[(i - lo) * nw + wk];
-                        let (dist, nrm) = wall.distance(pi);
-                        let overlap = ri - dist;
-                        if overlap <= -reach_extra {
-                            *h = [0.0; 6];
-                            continue;
-                        }
-                        let v_rel = sub(sub(vi, wall.velocity_m_s), cross(scale(wi, ri), nrm));
-                        let st = ContactState {
-                            n: nrm,
-                            overlap_m: overlap,
-                            v_rel,
-                            omega_rel: wi,
-                            r_star_m: ri,
-                            m_star_kg: mi,
-                        };
-                        let cf = model.interact(&model.wall, &st, h, dt);
-                        fi = add(fi, cf.force);
-                        ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
-                        w.wforce[wk] = sub(w.wforce[wk], cf.force);
-                    }
-                    let a = &mut w.acc[i - lo];
-                    a.f = add(a.f, fi);
-                    a.t = add(a.t, ti);
                 }
-            });
-        });
+                for (wk, wall) in walls.iter().enumerate() {
+                    let h = &mut w.whist[(i - lo) * nw + wk];
+                    let (dist, nrm) = wall.distance(pi);
+                    let overlap = ri - dist;
+                    if overlap <= -reach_extra {
+                        *h = [0.0; 6];
+                        continue;
+                    }
+                    let v_rel = sub(sub(vi, wall.velocity_m_s), cross(scale(wi, ri), nrm));
+                    let st = ContactState {
+                        n: nrm,
+                        overlap_m: overlap,
+                        v_rel,
+                        omega_rel: wi,
+                        r_star_m: ri,
+                        m_star_kg: mi,
+                    };
+                    let cf = model.interact(&model.wall, &st, h, dt);
+                    fi = add(fi, cf.force);
+                    ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
+                    w.wforce[wk] = sub(w.wforce[wk], cf.force);
+                }
+                let a = &mut w.acc[i - lo];
+                a.f = add(a.f, fi);
+                a.t = add(a.t, ti);
+            }
+        };
+        if parallel(n) {
+            self.pool.install(|| work.par_iter_mut().for_each(body));
+        } else {
+            work.iter_mut().for_each(body);
+        }
         drop(work);
         for f in self.wall_force.iter_mut() {
             *f = [0.0; 3];
@@ -648,40 +689,47 @@ impl Simulation {
         let acc = &mut self.acc;
         let vel = &mut self.vel;
         let omega = &mut self.omega;
-        self.pool.install(|| {
-            acc.par_chunks_mut(cl)
-                .zip(vel.par_chunks_mut(cl))
-                .zip(omega.par_chunks_mut(cl))
-                .enumerate()
-                .for_each(|(t, ((a, v), w))| {
-                    let lo = t * cl;
-                    let hi = lo + a.len();
-                    for k in 0..t.min(chunks) {
-                        if (max_j[k] as usize) < lo {
-                            continue;
-                        }
-                        for s in &spills[k] {
-                            let j = s.j as usize;
-                            if j >= lo && j < hi {
-                                let e = &mut a[j - lo];
-                                e.f = add(e.f, s.f);
-                                e.t = add(e.t, s.t);
-                            }
-                        }
+        let mut work: Vec<_> = acc
+            .chunks_mut(cl)
+            .zip(vel.chunks_mut(cl))
+            .zip(omega.chunks_mut(cl))
+            .enumerate()
+            .collect();
+        let body = |item: &mut KickChunk<'_>| {
+            let (t, ((a, v), w)) = item;
+            let t = *t;
+            let lo = t * cl;
+            let hi = lo + a.len();
+            for k in 0..t.min(chunks) {
+                if (max_j[k] as usize) < lo {
+                    continue;
+                }
+                for s in &spills[k] {
+                    let j = s.j as usize;
+                    if j >= lo && j < hi {
+                        let e = &mut a[j - lo];
+                        e.f = add(e.f, s.f);
+                        e.t = add(e.t, s.t);
                     }
-                    if !kick {
-                        return;
-                    }
-                    for k in 0..a.len() {
-                        let i = lo + k;
-                        if !active[i] || fixed[i] {
-                            continue;
-                        }
-                        let acc_lin = add(scale(add(a[k].f, ext[i]), inv_mass[i]), g);
-                        v[k] = add(v[k], scale(acc_lin, 0.5 * dt));
-                        w[k] = add(w[k], scale(a[k].t, 0.5 * dt * inv_inertia[i]));
-                    }
-                });
-        });
+                }
+            }
+            if !kick {
+                return;
+            }
+            for k in 0..a.len() {
+                let i = lo + k;
+                if !active[i] || fixed[i] {
+                    continue;
+                }
+                let acc_lin = add(scale(add(a[k].f, ext[i]), inv_mass[i]), g);
+                v[k] = add(v[k], scale(acc_lin, 0.5 * dt));
+                w[k] = add(w[k], scale(a[k].t, 0.5 * dt * inv_inertia[i]));
+            }
+        };
+        if parallel(n) {
+            self.pool.install(|| work.par_iter_mut().for_each(body));
+        } else {
+            work.iter_mut().for_each(body);
+        }
     }
 }
