@@ -20,6 +20,8 @@ use crate::runs::{RunRecord, RunStore};
 /// What every handler can reach.
 #[derive(Clone)]
 pub struct AppState {
+    /// The job queue (queued recoats, prints).
+    pub jobs: crate::jobs::Jobs,
     /// The calibration session, if one was started since the daemon began.
     pub calibration: Arc<tokio::sync::Mutex<Option<crate::calseq::Session>>>,
     /// The simulated machine, when the daemon runs on it.
@@ -99,6 +101,14 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/recoats", post(start_recoat))
         .route("/api/v1/recoats/{id}", get(get_recoat))
         .route("/api/v1/recoats/{id}/trace", get(get_trace))
+        .route("/api/v1/runs", get(list_runs))
+        .route("/api/v1/stream", get(stream::upgrade))
+        .route("/metrics", get(metrics))
+        .route("/api/v1/prints", get(prints::list).post(prints::create))
+        .route("/api/v1/prints/{id}", get(prints::get_one))
+        .route("/api/v1/prints/{id}/{action}", post(prints::action))
+        .route("/api/v1/runs/{id}", get(get_recoat))
+        .route("/api/v1/runs/{id}/trace", get(get_trace))
         .route("/api/v1/stop", post(stop))
         .route("/api/v1/alarm/clear", post(clear_alarm))
         .route("/api/v1/blade", get(get_blade).put(put_blade))
@@ -119,7 +129,56 @@ pub fn app(state: AppState) -> Router {
             axum::routing::put(calibration::sim_place).delete(calibration::sim_clear),
         )
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
+        .layer(axum::middleware::from_fn_with_state(
+            Arc::new(state.config.auth.clone()),
+            crate::auth::check,
+        ))
         .with_state(state)
+}
+
+async fn metrics(State(s): State<AppState>) -> Result<Response, ApiError> {
+    let runs = s
+        .runs
+        .counts()
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    let st = s.device.status();
+    let busy = f64::from(u8::from(st.state != crate::device::DaemonState::Idle));
+    let linked = st.link.map_or(1.0, |l| {
+        f64::from(u8::from(l != hal::stepper::LinkState::Disconnected))
+    });
+    let text = s.device.metrics().render(
+        &runs,
+        &[
+            (
+                "recoater_live_subscribers",
+                "Live stream subscribers.",
+                s.device.live().subscribers() as f64,
+            ),
+            (
+                "recoater_busy",
+                "1 while a run or reading is in progress.",
+                busy,
+            ),
+            (
+                "recoater_stepper_link_up",
+                "1 while the motion controller's link is up.",
+                linked,
+            ),
+            (
+                "recoater_bridge_sample_rate_hz",
+                "Configured bridge sample rate, S/s.",
+                hal::bridge::SampleRate::BASE_HZ / f64::from(s.config.bridges.sample_rate_divisor),
+            ),
+        ],
+    );
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        text,
+    )
+        .into_response())
 }
 
 async fn status(State(s): State<AppState>) -> Json<MachineStatus> {
@@ -138,7 +197,19 @@ async fn start_recoat(
             message: e.to_string(),
             field: Some(e.field),
         })?;
-    let id = s.device.recoat(params).await?;
+    let id = if req.queue {
+        s.jobs.enqueue_recoat(params)?.id
+    } else {
+        if let Some(why) = s.jobs.busy() {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                format!(
+                    "the machine is taken by the job queue: {why}; send \"queue\": true to queue this recoat"
+                ),
+            ));
+        }
+        s.device.recoat(params).await?
+    };
     let location = format!("/api/v1/recoats/{id}");
     let body = json!({ "id": id, "state": "queued", "location": location });
     Ok((
@@ -147,6 +218,111 @@ async fn start_recoat(
         Json(body),
     )
         .into_response())
+}
+
+/// Query of `GET /api/v1/runs`.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunsQuery {
+    kind: Option<String>,
+    status: Option<String>,
+    since: Option<String>,
+    limit: Option<String>,
+    cursor: Option<String>,
+}
+
+/// Most runs on one page.
+const MAX_PAGE: usize = 1000;
+
+async fn list_runs(
+    State(s): State<AppState>,
+    q: Result<axum::extract::Query<RunsQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let q = q
+        .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, e.body_text()))?
+        .0;
+    let bad = |field: &'static str, message: String| ApiError {
+        status: StatusCode::UNPROCESSABLE_ENTITY,
+        message,
+        field: Some(field),
+    };
+    let state = q
+        .status
+        .as_deref()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            serde_json::from_value::<crate::runs::RunState>(json!(v)).map_err(|_| {
+                bad(
+                    "status",
+                    format!(
+                        "status = {v:?}: must be one of queued, running, completed, aborted, fault, disconnected, collision, interrupted"
+                    ),
+                )
+            })
+        })
+        .transpose()?;
+    let limit = match q.limit.as_deref().filter(|v| !v.is_empty()) {
+        None => 100,
+        Some(v) => v
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=MAX_PAGE).contains(n))
+            .ok_or_else(|| {
+                bad(
+                    "limit",
+                    format!("limit = {v:?}: must be an integer in 1..={MAX_PAGE}"),
+                )
+            })?,
+    };
+    let before_id = q
+        .cursor
+        .as_deref()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            v.parse::<u64>().map_err(|_| {
+                bad(
+                    "cursor",
+                    format!("cursor = {v:?}: use the next_cursor of the previous page"),
+                )
+            })
+        })
+        .transpose()?;
+    let since = q
+        .since
+        .as_deref()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            // A bare date means its midnight, UTC.
+            let full = if v.len() == 10 {
+                format!("{v}T00:00:00Z")
+            } else {
+                v.to_string()
+            };
+            humantime::parse_rfc3339_weak(&full)
+                .map(|t| humantime::format_rfc3339_millis(t).to_string())
+                .map_err(|e| {
+                    bad(
+                        "since",
+                        format!("since = {v:?}: {e} (RFC 3339, e.g. 2026-12-01T00:00:00Z)"),
+                    )
+                })
+        })
+        .transpose()?;
+    let query = crate::runs::RunQuery {
+        kind: q.kind.filter(|k| !k.is_empty()),
+        state,
+        since,
+        before_id,
+        limit,
+    };
+    let runs = s
+        .runs
+        .list(&query)
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    let next_cursor = (runs.len() == limit)
+        .then(|| runs.last().map(|r| r.id.to_string()))
+        .flatten();
+    Ok(Json(json!({ "runs": runs, "next_cursor": next_cursor })))
 }
 
 fn run_id(raw: &str) -> Result<u64, ApiError> {
@@ -188,7 +364,7 @@ async fn get_trace(
 }
 
 async fn stop(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
-    let aborted = s.device.stop().await?;
+    let aborted = s.jobs.stop_all().await?;
     Ok(Json(json!({ "stopped": true, "aborted_run": aborted })))
 }
 
@@ -456,5 +632,190 @@ mod calibration {
     ) -> Result<Json<serde_json::Value>, ApiError> {
         sim(&s)?.place_load(None);
         Ok(Json(json!({ "load": null })))
+    }
+}
+
+/// The live stream: a WebSocket of machine status changes and the force
+/// samples of the current pass.
+mod stream {
+    use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+
+    use super::*;
+
+    pub(super) async fn upgrade(State(s): State<AppState>, ws: WebSocketUpgrade) -> Response {
+        ws.on_upgrade(move |socket| serve(socket, s))
+    }
+
+    fn samples_message(run: Option<u64>, b: &crate::acquisition::Batch) -> String {
+        let samples: Vec<serde_json::Value> = b
+            .rows
+            .iter()
+            .map(|r| {
+                json!({
+                    "t_s": r.t_s,
+                    "x_mm": r.x_mm,
+                    "fx_n": r.fx_n,
+                    "fz_n": r.fz_n,
+                    "position": r.position,
+                })
+            })
+            .collect();
+        json!({
+            "type": "samples",
+            "run": run,
+            "lost_before": b.lost_before,
+            "samples": samples,
+        })
+        .to_string()
+    }
+
+    /// Sends the current status, then every change and every batch. The
+    /// status is a watch (a slow client sees the latest, skipping the
+    /// ones in between); samples come through a bounded queue of the live
+    /// hub (a slow client misses batches and is told how many samples).
+    async fn serve(mut socket: WebSocket, s: AppState) {
+        let mut status = s.device.watch();
+        let mut samples = s.device.subscribe();
+        let mut send_status = true;
+        loop {
+            if send_status {
+                let st = status.borrow_and_update().clone();
+                let msg = json!({ "type": "status", "status": st }).to_string();
+                if socket.send(Message::Text(msg.into())).await.is_err() {
+                    return;
+                }
+                send_status = false;
+            }
+            tokio::select! {
+                changed = status.changed() => {
+                    if changed.is_err() {
+                        let _ = socket.send(Message::Close(None)).await;
+                        return;
+                    }
+                    send_status = true;
+                }
+                batch = samples.recv() => {
+                    let Some(b) = batch else { return };
+                    let run = s.device.status().current_run;
+                    let text = samples_message(run, &b);
+                    if socket.send(Message::Text(text.into())).await.is_err() {
+                        return;
+                    }
+                }
+                incoming = socket.recv() => {
+                    match incoming {
+                        None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return,
+                        // Anything a client sends is ignored (pings are
+                        // answered by the library).
+                        Some(Ok(_)) => {}
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl From<crate::jobs::JobError> for ApiError {
+    fn from(e: crate::jobs::JobError) -> Self {
+        use crate::jobs::JobError;
+        let status = match e {
+            JobError::NotFound(_) => StatusCode::NOT_FOUND,
+            JobError::Conflict { .. } => StatusCode::CONFLICT,
+            JobError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        };
+        Self::new(status, e.to_string())
+    }
+}
+
+/// Multi-layer prints.
+mod prints {
+    use super::*;
+    use crate::jobs::PrintRecord;
+
+    /// Body of `POST /api/v1/prints`.
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub(super) struct PrintRequest {
+        layers: u32,
+        velocity_mm_s: f64,
+        layer_um: f64,
+        travel_mm: Option<f64>,
+        blade_height_um: Option<f64>,
+        dwell_s: Option<f64>,
+    }
+
+    /// Most layers in one print.
+    const MAX_LAYERS: u32 = 100_000;
+
+    pub(super) async fn create(
+        State(s): State<AppState>,
+        body: Result<Json<PrintRequest>, JsonRejection>,
+    ) -> Result<Response, ApiError> {
+        let Json(req) = body?;
+        let bad = |field: &'static str, message: String| ApiError {
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            message,
+            field: Some(field),
+        };
+        if !(1..=MAX_LAYERS).contains(&req.layers) {
+            return Err(bad(
+                "layers",
+                format!("layers = {}: must be in 1..={MAX_LAYERS}", req.layers),
+            ));
+        }
+        if let Some(d) = req.dwell_s {
+            if !(d.is_finite() && (0.0..=86_400.0).contains(&d)) {
+                return Err(bad(
+                    "dwell_s",
+                    format!("dwell_s = {d}: must be in 0..=86400 s"),
+                ));
+            }
+        }
+        let recoat = RecoatRequest {
+            velocity_mm_s: req.velocity_mm_s,
+            layer_um: req.layer_um,
+            travel_mm: req.travel_mm,
+            blade_height_um: req.blade_height_um,
+            queue: true,
+        };
+        let params = recoat
+            .validate(&s.config, s.max_level_um)
+            .map_err(|e| bad(e.field, e.to_string()))?;
+        let p = s.jobs.create_print(req.layers, params, req.dwell_s)?;
+        let location = format!("/api/v1/prints/{}", p.id);
+        Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(p)).into_response())
+    }
+
+    fn print_id(raw: &str) -> Result<u64, ApiError> {
+        raw.parse()
+            .map_err(|_| ApiError::not_found(format_args!("print {raw:?}")))
+    }
+
+    pub(super) async fn get_one(
+        State(s): State<AppState>,
+        Path(raw): Path<String>,
+    ) -> Result<Json<PrintRecord>, ApiError> {
+        Ok(Json(s.jobs.print(print_id(&raw)?)?))
+    }
+
+    pub(super) async fn list(
+        State(s): State<AppState>,
+    ) -> Result<Json<serde_json::Value>, ApiError> {
+        Ok(Json(json!({ "prints": s.jobs.prints(100)? })))
+    }
+
+    pub(super) async fn action(
+        State(s): State<AppState>,
+        Path((raw, action)): Path<(String, String)>,
+    ) -> Result<Json<PrintRecord>, ApiError> {
+        let id = print_id(&raw)?;
+        let p = match action.as_str() {
+            "continue" => s.jobs.continue_print(id)?,
+            "pause" => s.jobs.pause(id)?,
+            "resume" => s.jobs.resume(id)?,
+            "cancel" => s.jobs.cancel(id).await?,
+            _ => return Err(ApiError::new(StatusCode::NOT_FOUND, "no such endpoint")),
+        };
+        Ok(Json(p))
     }
 }

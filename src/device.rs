@@ -210,6 +210,9 @@ pub enum Command {
     Recoat {
         /// Validated parameters.
         params: RecoatParams,
+        /// A queued run already in the store to carry out; a new recoat run
+        /// if `None`.
+        run: Option<u64>,
         /// Run id or refusal.
         reply: oneshot::Sender<Result<u64, StartError>>,
     },
@@ -283,6 +286,7 @@ pub struct DeviceHandle {
     tx: mpsc::Sender<Command>,
     status: watch::Receiver<MachineStatus>,
     live: Arc<LiveHub>,
+    metrics: Arc<crate::metrics::Metrics>,
 }
 
 impl DeviceHandle {
@@ -299,9 +303,28 @@ impl DeviceHandle {
     /// # Errors
     /// [`StartError`].
     pub async fn recoat(&self, params: RecoatParams) -> Result<u64, StartError> {
-        self.request(|reply| Command::Recoat { params, reply })
-            .await
-            .unwrap_or(Err(StartError::Unavailable))
+        self.request(|reply| Command::Recoat {
+            params,
+            run: None,
+            reply,
+        })
+        .await
+        .unwrap_or(Err(StartError::Unavailable))
+    }
+
+    /// Carries out run `id`, stored `queued` beforehand (a queued recoat or
+    /// a print layer), with `params`.
+    ///
+    /// # Errors
+    /// [`StartError`]; the run stays queued then.
+    pub async fn run_queued(&self, id: u64, params: RecoatParams) -> Result<u64, StartError> {
+        self.request(|reply| Command::Recoat {
+            params,
+            run: Some(id),
+            reply,
+        })
+        .await
+        .unwrap_or(Err(StartError::Unavailable))
     }
 
     /// Stops and waits until the machine is safe; returns the aborted run.
@@ -384,6 +407,11 @@ impl DeviceHandle {
     pub fn live(&self) -> &LiveHub {
         &self.live
     }
+
+    /// The device task's counters.
+    pub fn metrics(&self) -> &crate::metrics::Metrics {
+        &self.metrics
+    }
 }
 
 /// Starts the device task.
@@ -425,11 +453,13 @@ where
         }),
     );
     let live = Arc::new(LiveHub::new(config.recording.live_queue_batches));
+    let metrics = Arc::new(crate::metrics::Metrics::default());
     let task = Task {
         dev: devices,
         blade,
         force_model,
         live: Arc::clone(&live),
+        metrics: Arc::clone(&metrics),
         shutdown_requested: false,
         config,
         runs,
@@ -443,6 +473,7 @@ where
             tx,
             status: status_rx,
             live,
+            metrics,
         },
         join,
     )
@@ -575,6 +606,7 @@ struct Task<S: Stepper, P: PiezoOutput, B: BridgeInput, L: Platform> {
     blade: Blade,
     force_model: Arc<crate::force::ForceModel>,
     live: Arc<LiveHub>,
+    metrics: Arc<crate::metrics::Metrics>,
     config: Arc<Config>,
     runs: Arc<RunStore>,
     rx: mpsc::Receiver<Command>,
@@ -730,11 +762,18 @@ where
                     }
                     let _ = reply.send(r);
                 }
-                Some(Command::Recoat { params, reply }) => match self.ready_for_motion().await {
+                Some(Command::Recoat { params, run, reply }) => match self.ready_for_motion().await
+                {
                     Err(e) => {
                         let _ = reply.send(Err(e));
                     }
-                    Ok(()) => match self.runs.create(params) {
+                    Ok(()) => match run.map_or_else(
+                        || self.runs.create(params),
+                        |id| match self.runs.get(id) {
+                            Some(r) if r.state == RunState::Queued => Ok(r),
+                            _ => Err(crate::runs::StoreError::NotFound(id)),
+                        },
+                    ) {
                         Ok(rec) => {
                             let _ = reply.send(Ok(rec.id));
                             if self.run_recoat(rec.id, params).await {
@@ -1245,20 +1284,29 @@ where
                 true,
             ),
             Err(Abort::Fault(m)) => {
+                crate::metrics::Metrics::add(&self.metrics.device_faults, 1);
                 self.status.last_error = Some(m.clone());
                 (RunState::Fault, Some(m), None, false)
             }
             Err(Abort::Disconnected(m)) => {
+                crate::metrics::Metrics::add(&self.metrics.link_losses, 1);
                 self.status.last_error = Some(m.clone());
                 (RunState::Disconnected, Some(m), None, false)
             }
             Err(Abort::Collision(m)) => {
+                crate::metrics::Metrics::add(&self.metrics.collision_trips, 1);
                 self.status.last_error = Some(m.clone());
                 (RunState::Collision, Some(m), None, false)
             }
         };
         let summary = ctx.acc.summary();
         let (lost, range, recording) = (ctx.lost_samples, ctx.piezo_range, ctx.recording);
+        if let Some(r) = recording {
+            crate::metrics::Metrics::add(
+                &self.metrics.consumer_lost_samples,
+                r.recorder_lost_samples + r.live_lost_samples,
+            );
+        }
         self.store(id, |r| {
             r.state = state;
             r.finished_at = Some(now_rfc3339());
@@ -1288,6 +1336,10 @@ where
             .read_block()
             .await
             .map_err(fault("bridge input"))?;
+        use crate::metrics::Metrics;
+        Metrics::add(&self.metrics.bridge_blocks, 1);
+        Metrics::add(&self.metrics.bridge_samples, b.samples_uv.len() as u64);
+        Metrics::add(&self.metrics.bridge_lost_samples, b.lost_samples);
         if b.lost_samples > 0 {
             tracing::warn!(run = ctx.id, lost = b.lost_samples, "bridge samples lost");
             ctx.lost_samples += b.lost_samples;

@@ -4,11 +4,15 @@
 
 pub mod acquisition;
 pub mod api;
+pub mod auth;
 pub mod blade;
 pub mod calseq;
 pub mod config;
+pub mod ctl;
 pub mod device;
 pub mod force;
+pub mod jobs;
+pub mod metrics;
 pub mod plot;
 pub mod positioner;
 pub mod recoat;
@@ -125,7 +129,10 @@ pub async fn serve(
             ));
         }
     };
+    let jobs = jobs::Jobs::start(Arc::clone(&runs), device.clone())
+        .map_err(|e| ServeError::Backend(format!("job queue: {e}")))?;
     let state = api::AppState {
+        jobs,
         calibration: Arc::default(),
         sim,
         device: device.clone(),

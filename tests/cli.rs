@@ -112,10 +112,17 @@ fn sigterm_during_a_pass_aborts_the_run_keeps_the_trace_and_exits_cleanly() {
     let status = d.wait_exit(Duration::from_secs(15));
     assert!(status.success(), "{status:?}");
 
-    let rec: Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join(format!("runs/{id}/run.json"))).unwrap(),
-    )
-    .unwrap();
+    // The run is closed in the database file itself.
+    let db = rusqlite::Connection::open(dir.path().join("recoater.db")).unwrap();
+    let (state, json): (String, String) = db
+        .query_row(
+            "SELECT state, record FROM runs WHERE id = ?1",
+            [id as i64],
+            |r| Ok((r.get(0)?, r.get(1)?)),
+        )
+        .unwrap();
+    assert_eq!(state, "aborted");
+    let rec: Value = serde_json::from_str(&json).unwrap();
     assert_eq!(rec["state"], "aborted");
     assert!(rec["message"].as_str().unwrap().contains("shut down"));
     let trace = std::fs::read_to_string(dir.path().join(format!("runs/{id}/trace.csv"))).unwrap();
@@ -172,4 +179,33 @@ fn a_run_cut_short_by_a_crash_is_interrupted_after_restart() {
         &json!({"velocity_mm_s": 150, "layer_um": 50, "travel_mm": 10}),
     );
     assert_eq!(r.json::<Value>().unwrap()["id"], id + 1);
+}
+
+#[test]
+fn json_logs_are_one_object_per_line_and_name_the_closed_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("daemon.log");
+    let mut d =
+        Daemon::start_json_logged(&common::default_config(), &dir.path().join("data"), &log);
+    let id = start_slow_recoat(&d, 5.0);
+    d.signal("TERM");
+    assert!(d.wait_exit(Duration::from_secs(15)).success());
+    let text = std::fs::read_to_string(&log).unwrap();
+    let events: Vec<Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}")))
+        .collect();
+    assert!(events.len() >= 3, "{text}");
+    for e in &events {
+        assert!(e["timestamp"].is_string() && e["level"].is_string(), "{e}");
+        assert!(e["fields"]["message"].is_string(), "{e}");
+    }
+    let run_logged = events.iter().any(|e| {
+        e.to_string().contains(&format!("\"run\":{id}"))
+            || e["fields"]["message"]
+                .as_str()
+                .unwrap()
+                .contains(&id.to_string())
+    });
+    assert!(run_logged, "no event names run {id}: {text}");
 }

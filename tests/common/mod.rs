@@ -36,16 +36,84 @@ impl Daemon {
     }
 
     pub fn start_with(config: &Path, data_dir: &Path, time_scale: f64, stepper: &str) -> Self {
+        Self::spawn(
+            config,
+            data_dir,
+            time_scale,
+            stepper,
+            "warn",
+            Stdio::inherit(),
+        )
+    }
+
+    /// Starts with `RUST_LOG=debug`, the log going to `log`.
+    #[allow(dead_code)]
+    pub fn start_logged(config: &Path, data_dir: &Path, time_scale: f64, log: &Path) -> Self {
+        let f = std::fs::File::create(log).unwrap();
+        Self::spawn(
+            config,
+            data_dir,
+            time_scale,
+            "model",
+            "debug",
+            Stdio::from(f),
+        )
+    }
+
+    /// Starts with `--log-json` at `RUST_LOG=info`, the log going to `log`.
+    #[allow(dead_code)]
+    pub fn start_json_logged(config: &Path, data_dir: &Path, log: &Path) -> Self {
+        let f = std::fs::File::create(log).unwrap();
+        Self::spawn_with(
+            config,
+            data_dir,
+            5.0,
+            "model",
+            "info",
+            Stdio::from(f),
+            &["--log-json"],
+        )
+    }
+
+    fn spawn(
+        config: &Path,
+        data_dir: &Path,
+        time_scale: f64,
+        stepper: &str,
+        log_level: &str,
+        stderr: Stdio,
+    ) -> Self {
+        Self::spawn_with(
+            config,
+            data_dir,
+            time_scale,
+            stepper,
+            log_level,
+            stderr,
+            &[],
+        )
+    }
+
+    fn spawn_with(
+        config: &Path,
+        data_dir: &Path,
+        time_scale: f64,
+        stepper: &str,
+        log_level: &str,
+        stderr: Stdio,
+        extra: &[&str],
+    ) -> Self {
         let mut child = Command::new(env!("CARGO_BIN_EXE_recoater"))
+            .args(extra)
             .args(["serve", "--config"])
             .arg(config)
             .args(["--port", "0", "--data-dir"])
             .arg(data_dir)
             .args(["--time-scale", &time_scale.to_string()])
             .args(["--sim-stepper", stepper])
-            .env("RUST_LOG", "warn")
+            .env("RUST_LOG", log_level)
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(stderr)
             .spawn()
             .expect("start recoater");
         let stdout = child.stdout.take().unwrap();
