@@ -9,6 +9,7 @@ pub mod blade;
 pub mod calseq;
 pub mod config;
 pub mod ctl;
+pub mod dem_cli;
 pub mod device;
 pub mod force;
 pub mod jobs;

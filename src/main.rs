@@ -58,6 +58,12 @@ enum Cmd {
         #[command(subcommand)]
         command: ForceCmd,
     },
+    /// Run the embedded DEM powder model: spread a layer, or measure an
+    /// angle of repose (defaults: the calibrated medium powder).
+    Dem {
+        #[command(subcommand)]
+        command: recoater::dem_cli::DemCmd,
+    },
     /// Make API tokens and their hashes for `[[auth.tokens]]`.
     Token {
         #[command(subcommand)]
@@ -444,6 +450,18 @@ fn main() -> ExitCode {
             }
         };
     }
+    if let Cmd::Dem { command } = &cli.command {
+        return match recoater::dem_cli::run(command) {
+            Ok(msg) => {
+                println!("{msg}");
+                ExitCode::SUCCESS
+            }
+            Err(f) => {
+                eprintln!("recoater: {}", f.message);
+                ExitCode::from(f.code)
+            }
+        };
+    }
     if let Cmd::Token { command } = &cli.command {
         return match token_cmd(command) {
             Ok(msg) => {
@@ -476,7 +494,11 @@ fn main() -> ExitCode {
         };
     }
     let result = match cli.command {
-        Cmd::Positioner { .. } | Cmd::Force { .. } | Cmd::Token { .. } | Cmd::Ctl { .. } => {
+        Cmd::Positioner { .. }
+        | Cmd::Force { .. }
+        | Cmd::Dem { .. }
+        | Cmd::Token { .. }
+        | Cmd::Ctl { .. } => {
             unreachable!("handled above")
         }
         Cmd::CheckConfig { file } => load(&file).map(|c| {

@@ -1,0 +1,148 @@
+//! `recoater dem recoat` and `recoater dem repose` as a user runs them:
+//! files written, their shape, and exit code 2 for bad parameters with
+//! nothing written.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn recoater(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .args(args)
+        .output()
+        .expect("runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A small spreading run: 4 d_max wide, 0.2 mm of build plate, a 2 d_max
+/// layer (about 400 particles, a few seconds).
+fn small_recoat(out: &Path, extra: &[&str]) -> Output {
+    let out = out.to_str().expect("utf-8 path");
+    let mut args = vec![
+        "dem",
+        "recoat",
+        "--layer-um",
+        "90",
+        "--velocity-mm-s",
+        "100",
+        "--powder",
+        "15-45",
+        "--surface-energy",
+        "1.0",
+        "--width-um",
+        "180",
+        "--length-mm",
+        "0.2",
+        "--seed",
+        "3",
+        "--out",
+        out,
+    ];
+    args.extend_from_slice(extra);
+    recoater(&args)
+}
+
+#[test]
+fn recoat_writes_metrics_and_the_force_series() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let o = small_recoat(&out, &["--rolling", "0.1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    let phi = m["packing_fraction_mean"].as_f64().unwrap();
+    assert!((0.0..0.74).contains(&phi), "packing fraction {phi}");
+    assert!(m["packing_fraction_std"].as_f64().unwrap() >= 0.0);
+    assert!(m["roughness_um"].as_f64().unwrap() > 0.0);
+    // The blade pushes powder: positive mean shear, RMS at least the mean.
+    let fx = m["fx_mean_n_per_m"].as_f64().unwrap();
+    assert!(fx > 0.0, "shear {fx}");
+    assert!(m["fx_rms_n_per_m"].as_f64().unwrap() >= fx);
+    assert!(m["fz_rms_n_per_m"].as_f64().is_some());
+    assert!(m["particles"].as_u64().unwrap() > 100);
+    assert!(m["steps"].as_u64().unwrap() > 1000);
+    assert!(m["wall_time_s"].as_f64().unwrap() > 0.0);
+    assert_eq!(m["params"]["layer_um"].as_f64(), Some(90.0));
+    assert_eq!(m["params"]["velocity_mm_s"].as_f64(), Some(100.0));
+
+    let csv = std::fs::read_to_string(out.join("forces.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("t_s,x_mm,fx_n_per_m,fz_n_per_m"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert!(rows.len() > 10, "{} rows", rows.len());
+    // Time and blade position rise together at the set velocity.
+    for w in rows.windows(2) {
+        assert!(w[1][0] > w[0][0] && w[1][1] > w[0][1]);
+        let v = (w[1][1] - w[0][1]) / (w[1][0] - w[0][0]);
+        assert!((v - 100.0).abs() < 1.0, "blade at {v} mm/s");
+    }
+    // No temporary files are left beside the outputs.
+    let names: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(names.len(), 2, "{names:?}");
+}
+
+#[test]
+fn bad_parameters_exit_2_naming_the_parameter_and_write_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&[&str], &str); 6] = [
+        (&["--layer-um", "-60"], "--layer-um"),
+        (&["--layer-um", "10"], "--layer-um"),
+        (&["--gap-um", "5"], "--gap-um"),
+        (&["--velocity-mm-s", "0"], "--velocity-mm-s"),
+        (&["--powder", "10-20"], "--powder"),
+        (&["--width-um", "-1"], "--width-um"),
+    ];
+    for (i, (extra, flag)) in cases.iter().enumerate() {
+        let out = dir.path().join(format!("case{i}"));
+        let o = small_recoat(&out, extra);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(flag), "{extra:?}: {}", stderr(&o));
+        assert!(!out.exists(), "{extra:?} wrote {}", out.display());
+    }
+    let out = dir.path().join("repose");
+    let o = recoater(&[
+        "dem",
+        "repose",
+        "--surface-energy",
+        "-1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--surface-energy"), "{}", stderr(&o));
+    assert!(!out.exists());
+}
+
+#[test]
+#[ignore = "a repose run takes minutes even with a short column; run with --ignored"]
+fn repose_writes_the_angle() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("heap");
+    // A short column (a few hundred particles) of the medium powder,
+    // settling for at most 2 ms.
+    let o = recoater(&[
+        "dem",
+        "repose",
+        "--column-height-um",
+        "300",
+        "--platform-um",
+        "400",
+        "--relax-ms",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    let angle = m["angle_deg"].as_f64().unwrap();
+    assert!(angle > 5.0 && angle < 80.0, "angle {angle}°");
+    assert!(m["particles_on_platform"].as_u64().unwrap() > 50);
+}
