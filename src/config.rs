@@ -677,6 +677,13 @@ impl Config {
             w.dose_factor >= 0.0 && w.dose_factor <= 10.0,
             "must be in 0..=10",
         )?;
+        if w.model == sim_hal::powder_dem::PowderModel::Dem {
+            w.dem.validate().map_err(|e| ConfigError::Invalid {
+                key: "sim.powder.dem",
+                value: "this table".into(),
+                allowed: e,
+            })?;
+        }
         Ok(())
     }
 

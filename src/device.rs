@@ -1379,6 +1379,11 @@ where
             .prepare_layer(params.layer_um)
             .await
             .map_err(fault("platform"))?;
+        self.dev
+            .platform
+            .prepare_pass(params.layer_um, params.velocity_mm_s)
+            .await
+            .map_err(fault("platform"))?;
         self.poll_inbox(id)?;
         // The pass starts from home with the blade set there (the wipe-out,
         // if one is due, happens off the powder).

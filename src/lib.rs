@@ -50,6 +50,20 @@ pub enum ServeError {
     DeviceTask(String),
 }
 
+/// The simulation settings with the DEM cache directory resolved: by
+/// default `data_dir/dem-cache`, a relative one under `data_dir`.
+fn sim_params(config: &Config) -> sim_hal::SimParams {
+    let mut p = config.sim.clone();
+    let data_dir = &config.daemon.data_dir;
+    let cache = &mut p.powder.dem.cache_dir;
+    *cache = Some(match cache.take() {
+        None => data_dir.join("dem-cache"),
+        Some(d) if d.is_relative() => data_dir.join(d),
+        Some(d) => d,
+    });
+    p
+}
+
 fn spawn_devices<S: hal::stepper::Stepper + 'static>(
     stepper: S,
     m: &sim_hal::SimMachine,
@@ -96,7 +110,7 @@ pub async fn serve(
     let sim;
     let (device, mut device_task) = match config.machine.backend {
         Backend::Sim => {
-            let m = sim_hal::SimMachine::new(config.machine_spec(), config.sim.clone());
+            let m = sim_hal::SimMachine::new(config.machine_spec(), sim_params(&config));
             sim = Some(m.clone());
             match config.sim.stepper {
                 sim_hal::SimStepperKind::Model => spawn_devices(

@@ -20,9 +20,19 @@ fn a_recoat_produces_a_consistent_trace_through_the_tinyg_emulator() {
 }
 
 fn recoat_produces_a_consistent_trace(stepper: &str) {
-    let config = Config::load(&common::default_config()).unwrap();
+    // The force checks below are sized for the analytic drag model (the
+    // DEM-driven forces have their own test, tests/dem_daemon.rs).
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start_stepper(dir.path(), 5.0, stepper);
+    let text = std::fs::read_to_string(common::default_config()).unwrap();
+    let mut cfg: toml::Table = toml::from_str(&text).unwrap();
+    cfg["sim"].as_table_mut().unwrap()["powder"]
+        .as_table_mut()
+        .unwrap()
+        .insert("model".into(), toml::Value::String("analytic".into()));
+    let path = dir.path().join("analytic.toml");
+    std::fs::write(&path, toml::to_string(&cfg).unwrap()).unwrap();
+    let config = Config::load(&path).unwrap();
+    let d = Daemon::start_with(&path, &dir.path().join("data"), 5.0, stepper);
     let (v, layer) = (100.0, 50.0);
 
     let r = d.post_json(

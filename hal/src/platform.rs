@@ -42,6 +42,22 @@ pub trait Platform: ErrorType + Send {
         &mut self,
         layer_um: f64,
     ) -> impl Future<Output = Result<(), Self::Error>> + Send;
+
+    /// Told the pass that follows: its layer and blade velocity, before
+    /// the blade moves. Real pistons need nothing from it and the provided
+    /// method does nothing; a simulated machine prepares the powder's
+    /// response to that pass here (it may take seconds).
+    ///
+    /// # Errors
+    /// Whatever the preparation reports; the pass should not start.
+    fn prepare_pass(
+        &mut self,
+        layer_um: f64,
+        velocity_mm_s: f64,
+    ) -> impl Future<Output = Result<(), Self::Error>> + Send {
+        let _ = (layer_um, velocity_mm_s);
+        async { Ok(()) }
+    }
 }
 
 /// Pistons that something outside this daemon positions (the print

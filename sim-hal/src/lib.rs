@@ -13,6 +13,7 @@ pub mod flexure;
 pub mod hysteresis;
 pub mod motion;
 pub mod powder;
+pub mod powder_dem;
 pub mod tinyg_emu;
 
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -161,6 +162,9 @@ pub enum SimError {
     /// A layer thickness the platform cannot make.
     #[error("layer thickness {0} µm must be a positive number")]
     Layer(f64),
+    /// The DEM window for a pass could not be run.
+    #[error("DEM powder model: {0}")]
+    Dem(String),
 }
 
 impl stepper::Error for SimError {
@@ -244,6 +248,8 @@ struct Plant {
     layer_um: f64,
     moves_accepted: u64,
     last_feedhold_s: Option<f64>,
+    /// The DEM forces prepared for the current pass.
+    dem: Option<Arc<powder_dem::DemProfile>>,
     /// A load placed on the blade by hand (calibration weights).
     external: Option<ExternalLoad>,
 }
@@ -339,6 +345,7 @@ impl SimMachine {
             moves_accepted: 0,
             external: None,
             last_feedhold_s: None,
+            dem: None,
         };
         Self {
             shared: Shared {
@@ -592,6 +599,8 @@ impl BridgeInput for SimBridges {
         let h_left = p.left.displacement_at(now);
         let h_right = p.right.displacement_at(now);
         let layer = p.layer_um;
+        // A profile prepared for another layer does not apply.
+        let dem = p.dem.clone().filter(|d| d.layer_um == layer);
         let external = p
             .external
             .map(|e| params.flexure.bridges_uv(e.fx_n, e.fz_n, e.position));
@@ -601,7 +610,9 @@ impl BridgeInput for SimBridges {
         for i in 0..n {
             let t = t0 + i as f64 * dt;
             let (x, v) = p.motion.sample(t);
-            let load = params.powder.load(x, v, layer, gap_left, gap_right);
+            let load = params
+                .powder
+                .load_with(dem.as_deref(), x, v, layer, gap_left, gap_right);
             let mut uv = params
                 .flexure
                 .bridges_uv(load.fx_n, load.fz_n, load.position);
@@ -661,6 +672,47 @@ impl Platform for SimPlatform {
         // The pistons take a moment to travel.
         self.shared.clock.sleep(Duration::from_millis(200)).await;
         self.shared.plant().layer_um = layer_um;
+        Ok(())
+    }
+
+    /// With `sim.powder.model = "dem"`, runs the DEM window for this
+    /// layer and velocity on the blocking pool (or reads it from the
+    /// cache) and lays its force statistics out along the bed.
+    async fn prepare_pass(&mut self, layer_um: f64, velocity_mm_s: f64) -> Result<(), SimError> {
+        let bed = &self.shared.params.powder;
+        if bed.model != powder_dem::PowderModel::Dem {
+            return Ok(());
+        }
+        {
+            let p = self.shared.plant();
+            if let Some(d) = &p.dem {
+                if d.layer_um == layer_um
+                    && d.stats.params.velocity_mm_s == bed.dem.window_velocity_mm_s(velocity_mm_s)
+                {
+                    return Ok(());
+                }
+            }
+        }
+        let window = bed.dem.clone();
+        let stats = tokio::task::spawn_blocking(move || {
+            powder_dem::load_or_run(
+                &window,
+                window.cache_dir.as_deref(),
+                layer_um,
+                velocity_mm_s,
+            )
+        })
+        .await
+        .map_err(|e| SimError::Dem(e.to_string()))?
+        .map_err(SimError::Dem)?;
+        let profile = powder_dem::DemProfile::new(
+            stats,
+            bed.supply_start_mm,
+            bed.overflow_mm,
+            bed.blade_length_mm,
+            self.shared.params.seed,
+        );
+        self.shared.plant().dem = Some(Arc::new(profile));
         Ok(())
     }
 }

@@ -24,13 +24,20 @@
 
 use std::f64::consts::PI;
 
+use crate::powder_dem::{DemProfile, DemWindow, PowderModel};
+
 /// Standard gravity, m/s².
 const G: f64 = 9.81;
 
 /// Geometry and material of the simulated powder bed.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PowderBed {
+    /// Where the blade forces over the powder come from: the DEM (default)
+    /// or the analytic heap model below.
+    pub model: PowderModel,
+    /// The DEM window run for each layer and velocity.
+    pub dem: DemWindow,
     /// Start of the supply platform, mm from home.
     pub supply_start_mm: f64,
     /// End of the supply platform, mm.
@@ -74,6 +81,8 @@ pub struct PowderBed {
 impl Default for PowderBed {
     fn default() -> Self {
         Self {
+            model: PowderModel::Dem,
+            dem: DemWindow::default(),
             supply_start_mm: 40.0,
             supply_end_mm: 100.0,
             build_start_mm: 120.0,
@@ -137,9 +146,53 @@ impl PowderBed {
         (collected - laid).max(0.0)
     }
 
-    /// Blade load at `x_mm` moving at `v_mm_s`, for a layer of `layer_um`
-    /// and gaps between the blade tip and the build surface at the left and
-    /// right ends of the blade.
+    /// The machine's heap cross-section at `x_mm` over the DEM window's
+    /// (both solid), with the layer laid at its nominal thickness: the
+    /// factor the window's force per width is scaled by.
+    pub fn dem_heap_factor(&self, x_mm: f64, layer_um: f64, dem: &DemProfile) -> f64 {
+        let solid_m2 = self.heap_kg_per_m(x_mm, layer_um, layer_um) / self.density_kg_m3;
+        solid_m2 / dem.stats.window_heap_solid_m2.max(1e-30)
+    }
+
+    /// Blade load with the powder's forces from `dem` when given (see
+    /// [`crate::powder_dem`]), otherwise from the analytic model. The
+    /// obstacle, digging in and the load position are the same in both.
+    pub fn load_with(
+        &self,
+        dem: Option<&DemProfile>,
+        x_mm: f64,
+        v_mm_s: f64,
+        layer_um: f64,
+        gap_left_um: f64,
+        gap_right_um: f64,
+    ) -> BladeLoad {
+        let Some(dem) = dem else {
+            return self.load(x_mm, v_mm_s, layer_um, gap_left_um, gap_right_um);
+        };
+        let mut load = self.load(x_mm, 0.0, layer_um, gap_left_um, gap_right_um);
+        if !self.over_powder(x_mm) || v_mm_s <= 0.0 {
+            return load;
+        }
+        let (fx, fz) = dem.at(x_mm);
+        // Starting from rest the heap is mobilised over the first mm/s.
+        let scale = v_mm_s.min(1.0)
+            * self.blade_length_mm
+            * 1e-3
+            * self.dem_heap_factor(x_mm, layer_um, dem);
+        let dig = (-gap_left_um).max(0.0) + (-gap_right_um).max(0.0);
+        load.fx_n += fx * scale;
+        load.fz_n += fz * scale + 0.5 * self.dig_stiffness_n_per_um * dig;
+        load.position = if gap_left_um + gap_right_um > 0.0 {
+            (2.0 * (gap_left_um - gap_right_um) / (gap_left_um + gap_right_um)).clamp(-1.0, 1.0)
+        } else {
+            0.0
+        };
+        load
+    }
+
+    /// Blade load at `x_mm` moving at `v_mm_s` from the analytic model, for
+    /// a layer of `layer_um` and gaps between the blade tip and the build
+    /// surface at the left and right ends of the blade.
     pub fn load(
         &self,
         x_mm: f64,
