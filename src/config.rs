@@ -756,6 +756,28 @@ mod tests {
     }
 
     #[test]
+    fn the_dem_window_is_checked_only_when_the_dem_drives_the_forces() {
+        let e = parse("[sim.powder.dem]\nwidth_um = 10\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sim.powder.dem") && e.contains("width_um"),
+            "{e}"
+        );
+        let e = parse("[sim.powder.dem]\npowder = \"1-2\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("powder"), "{e}");
+        let c =
+            parse("[sim.powder]\nmodel = \"analytic\"\n[sim.powder.dem]\nwidth_um = 10\n").unwrap();
+        assert_eq!(
+            c.sim.powder.model,
+            sim_hal::powder_dem::PowderModel::Analytic
+        );
+        assert!(parse("[sim.powder]\nmodel = \"fem\"\n").is_err());
+    }
+
+    #[test]
     fn out_of_range_values_name_the_key_and_range() {
         let e = parse("[axis]\nmax_velocity_mm_s = 200\n")
             .unwrap_err()
