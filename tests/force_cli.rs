@@ -168,6 +168,12 @@ fn the_daemon_uses_a_fitted_calibration() {
         .as_table_mut()
         .unwrap()
         .insert("time_scale".into(), toml::Value::Float(5.0));
+    // The force checks below are sized for the analytic drag model: at a
+    // 50 µm layer the DEM window spreads almost nothing (docs/dem.md).
+    cfg["sim"].as_table_mut().unwrap()["powder"]
+        .as_table_mut()
+        .unwrap()
+        .insert("model".into(), toml::Value::String("analytic".into()));
     std::fs::write(p.join("d.toml"), toml::to_string(&cfg).unwrap()).unwrap();
     let data = p.join("data");
     let mut child = Command::new(env!("CARGO_BIN_EXE_recoater"))
