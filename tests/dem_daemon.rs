@@ -113,10 +113,11 @@ fn daemon_recoat_forces_come_from_the_dem_window_of_that_layer_and_velocity() {
         // correlation lengths (< 1 %); the recovered force carries the
         // force calibration's error (about 1 % of the load) and the
         // bridge noise, 2.9 mN per sample averaged over > 500 samples
-        // (< 0.2 mN). Allowed: 5 % of the expected force plus 1 mN.
+        // (< 0.1 mN), and the cross-talk of Fz (a few % of a few mN).
+        // Allowed: 5 % of the expected force plus 0.5 mN.
         eprintln!("layer {layer} µm: recorded {got_n:.4} N, DEM window {expected_n:.4} N");
         assert!(
-            (got_n - expected_n).abs() < 0.05 * expected_n.abs() + 1e-3,
+            (got_n - expected_n).abs() < 0.05 * expected_n.abs() + 5e-4,
             "layer {layer} µm: recorded {got_n} N, DEM window {expected_n} N"
         );
         means.push((got_n, expected_n));
