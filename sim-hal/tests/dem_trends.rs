@@ -146,7 +146,7 @@ fn faster_blade_raises_roughness() {
 }
 
 #[test]
-#[ignore = "too slow for CI: one repose run at this size takes several minutes on two cores; run with --ignored"]
+#[ignore = "repose runs do not finish in reasonable time (one was stopped after 10 minutes); docs/dem.md"]
 fn angle_of_repose_rises_with_surface_energy() {
     // Thesis 5.5: the angle of repose rises with cohesion (33°, 43°, 63°
     // for the coarse, medium and fine powders, which the calibration maps
