@@ -677,6 +677,13 @@ impl Config {
             w.dose_factor >= 0.0 && w.dose_factor <= 10.0,
             "must be in 0..=10",
         )?;
+        if w.model == sim_hal::powder_dem::PowderModel::Dem {
+            w.dem.validate().map_err(|e| ConfigError::Invalid {
+                key: "sim.powder.dem",
+                value: "this table".into(),
+                allowed: e,
+            })?;
+        }
         Ok(())
     }
 
@@ -746,6 +753,28 @@ mod tests {
         assert_eq!(h.machine.backend, Backend::Hardware);
         assert_eq!(h.tinyg.unwrap().baud, 115_200);
         assert_eq!(h.axis.travel_mm, 310.0);
+    }
+
+    #[test]
+    fn the_dem_window_is_checked_only_when_the_dem_drives_the_forces() {
+        let e = parse("[sim.powder]\nmodel = \"dem\"\n[sim.powder.dem]\nwidth_um = 10\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sim.powder.dem") && e.contains("width_um"),
+            "{e}"
+        );
+        let e = parse("[sim.powder]\nmodel = \"dem\"\n[sim.powder.dem]\npowder = \"1-2\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("powder"), "{e}");
+        let c =
+            parse("[sim.powder]\nmodel = \"analytic\"\n[sim.powder.dem]\nwidth_um = 10\n").unwrap();
+        assert_eq!(
+            c.sim.powder.model,
+            sim_hal::powder_dem::PowderModel::Analytic
+        );
+        assert!(parse("[sim.powder]\nmodel = \"fem\"\n").is_err());
     }
 
     #[test]
