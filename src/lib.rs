@@ -10,6 +10,7 @@ pub mod calseq;
 pub mod config;
 pub mod ctl;
 pub mod device;
+pub mod discrepancy;
 pub mod force;
 pub mod jobs;
 pub mod metrics;

@@ -58,6 +58,19 @@ enum Cmd {
         #[command(subcommand)]
         command: ForceCmd,
     },
+    /// Find where measured runs and the project's model disagree, name the
+    /// missing effect, fit it and show the held-out gap shrink
+    /// (docs/discrepancy.md).
+    Discrepancy {
+        /// Directory holding `dataset.json` and the run files.
+        dataset: PathBuf,
+        /// Directory for report.json, report.md and fit.svg.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the permutation test and the bootstrap.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Make API tokens and their hashes for `[[auth.tokens]]`.
     Token {
         #[command(subcommand)]
@@ -450,6 +463,18 @@ fn main() -> ExitCode {
             }
         };
     }
+    if let Cmd::Discrepancy { dataset, out, seed } = &cli.command {
+        return match recoater::discrepancy::run_cmd(dataset, out, *seed) {
+            Ok(msg) => {
+                println!("{msg}");
+                ExitCode::SUCCESS
+            }
+            Err(f) => {
+                eprintln!("recoater: {}", f.message);
+                ExitCode::from(f.code)
+            }
+        };
+    }
     if let Cmd::Token { command } = &cli.command {
         return match token_cmd(command) {
             Ok(msg) => {
@@ -482,7 +507,11 @@ fn main() -> ExitCode {
         };
     }
     let result = match cli.command {
-        Cmd::Positioner { .. } | Cmd::Force { .. } | Cmd::Token { .. } | Cmd::Ctl { .. } => {
+        Cmd::Positioner { .. }
+        | Cmd::Force { .. }
+        | Cmd::Discrepancy { .. }
+        | Cmd::Token { .. }
+        | Cmd::Ctl { .. } => {
             unreachable!("handled above")
         }
         Cmd::CheckConfig { file } => load(&file).map(|c| {

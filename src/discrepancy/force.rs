@@ -1,0 +1,174 @@
+//! The force kind: weight-calibration sessions (`CAL.csv`) against the base
+//! model — one combined transfer function per axis, position independent,
+//! no offsets — and the candidate effects `zero_drift`, `crosstalk` and
+//! `load_position`.
+//!
+//! Observations are each reading's combined normal signal (the two normal
+//! bridges summed) and combined shear signal, as the thesis's combined
+//! transfer functions read them. Loaded readings are zeroed against the
+//! latest unloaded one (as the calibration sequence records them);
+//! unloaded readings hold the zero's drift since the session's first.
+
+use super::{Effect, Kind, ParamSpec, Problem, Run};
+use crate::force::files::read_cal;
+use crate::positioner::files::{FileError, column, err, next_record, number, open_csv};
+
+/// Reads the `t_s` column of a CAL.csv ([`read_cal`] checks the rest).
+fn read_times(file: &std::path::Path) -> Result<Vec<f64>, FileError> {
+    let (mut rdr, h) = open_csv(file)?;
+    let ti = column(file, &h, "t_s")?;
+    let mut t = Vec::new();
+    for rec in rdr.records() {
+        let (line, rec) = next_record(file, rec)?;
+        t.push(number(file, line, &rec, ti, "t_s")?);
+    }
+    Ok(t)
+}
+
+/// Builds the force problem.
+///
+/// # Errors
+/// [`FileError`] for a malformed session or one without loaded readings.
+pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
+    let mut y = Vec::new();
+    let mut run_of = Vec::new();
+    let mut region_of = Vec::new();
+    let mut sequences: Vec<Vec<usize>> = Vec::new();
+    let mut plot_x = Vec::new();
+    // Columns: base (normal, shear), drift (normal, shear), crosstalk
+    // (normal ← Fx, shear ← Fz), load position (normal p, p², shear p, p²).
+    let mut c: Vec<Vec<f64>> = vec![Vec::new(); 10];
+    for (ri, r) in runs.iter().enumerate() {
+        let pts = read_cal(&r.path)?;
+        let t = read_times(&r.path)?;
+        if !pts.iter().any(|p| p.fz_n != 0.0 || p.fx_n != 0.0) {
+            return Err(err(&r.path, 1, "mass_g", "no loaded readings"));
+        }
+        let t0 = t.first().copied().unwrap_or(0.0);
+        let mut t_zero = t0;
+        let drift: Vec<f64> = pts
+            .iter()
+            .zip(&t)
+            .map(|(p, &ti)| {
+                if p.fz_n == 0.0 && p.fx_n == 0.0 {
+                    t_zero = ti;
+                    ti - t0
+                } else {
+                    ti - t_zero
+                }
+            })
+            .collect();
+        for out in [0usize, 1] {
+            let mut groups: Vec<(String, Vec<(f64, usize)>)> = Vec::new();
+            for (k, p) in pts.iter().enumerate() {
+                let i = y.len();
+                let uv = p.uv;
+                y.push(if out == 0 {
+                    uv[0] + uv[1]
+                } else {
+                    uv[2] + uv[3]
+                });
+                run_of.push(ri);
+                plot_x.push(k as f64 + 1.0);
+                let (fz, fx, pos) = (p.fz_n, p.fx_n, p.position);
+                let own = if out == 0 { fz } else { fx };
+                let other = if out == 0 { fx } else { fz };
+                let outname = if out == 0 { "normal" } else { "shear" };
+                let label = if fz == 0.0 && fx == 0.0 {
+                    format!("{outname} signal, unloaded readings")
+                } else {
+                    let axis = if fz != 0.0 { "normal" } else { "shear" };
+                    format!("{outname} signal, {axis} loads at position {pos:+.2}")
+                };
+                let size = fz.abs() + fx.abs();
+                match groups.iter_mut().find(|g| g.0 == label) {
+                    Some(g) => g.1.push((size, i)),
+                    None => groups.push((label.clone(), vec![(size, i)])),
+                }
+                region_of.push(label);
+                let n = out == 0;
+                c[0].push(if n { fz } else { 0.0 });
+                c[1].push(if n { 0.0 } else { fx });
+                c[2].push(if n { drift[k] } else { 0.0 });
+                c[3].push(if n { 0.0 } else { drift[k] });
+                c[4].push(if n { other } else { 0.0 });
+                c[5].push(if n { 0.0 } else { other });
+                c[6].push(if n { own * pos } else { 0.0 });
+                c[7].push(if n { own * pos * pos } else { 0.0 });
+                c[8].push(if n { 0.0 } else { own * pos });
+                c[9].push(if n { 0.0 } else { own * pos * pos });
+            }
+            // Unloaded readings in time order; loads at one position in
+            // order of size: a missing effect is smooth along these.
+            for (label, mut g) in groups {
+                if !label.contains("unloaded") {
+                    g.sort_by(|a, b| a.0.total_cmp(&b.0));
+                }
+                sequences.push(g.into_iter().map(|x| x.1).collect());
+            }
+        }
+    }
+    let mut c = c.into_iter();
+    let mut next = || c.next().unwrap_or_default();
+    let p = |name, lo, hi| ParamSpec {
+        name,
+        range: (lo, hi),
+    };
+    // Ranges: the bridges read tens of µV/N (thesis: −32.7 normal, 20.9
+    // shear combined); cross-talk and position terms beyond 20 µV/N would
+    // be a wiring fault, not an effect; a zero drifting by 1 µV/s would
+    // drift by the full 50 g signal within a minute.
+    Ok(Problem {
+        kind: Kind::Force,
+        metric: "rms_uv",
+        unit: "µV",
+        runs: runs.iter().map(|r| r.name.clone()).collect(),
+        y,
+        run_of,
+        region_of,
+        sequences,
+        base: Effect {
+            name: "base",
+            signature: "one combined transfer function per axis",
+            params: vec![
+                p("normal_uv_per_n", -200.0, 200.0),
+                p("shear_uv_per_n", -200.0, 200.0),
+            ],
+            columns: vec![next(), next()],
+        },
+        candidates: vec![
+            Effect {
+                name: "zero_drift",
+                signature: "unloaded readings drifting with time, loaded ones with time since their zero",
+                params: vec![
+                    p("normal_uv_per_s", -1.0, 1.0),
+                    p("shear_uv_per_s", -1.0, 1.0),
+                ],
+                columns: vec![next(), next()],
+            },
+            Effect {
+                name: "crosstalk",
+                signature: "each axis's signal following the other axis's load",
+                params: vec![
+                    p("normal_from_shear_uv_per_n", -20.0, 20.0),
+                    p("shear_from_normal_uv_per_n", -20.0, 20.0),
+                ],
+                columns: vec![next(), next()],
+            },
+            Effect {
+                name: "load_position",
+                signature: "residual of loaded readings changing with the load position",
+                params: vec![
+                    p("normal_uv_per_n_per_p", -20.0, 20.0),
+                    p("normal_uv_per_n_per_p2", -20.0, 20.0),
+                    p("shear_uv_per_n_per_p", -20.0, 20.0),
+                    p("shear_uv_per_n_per_p2", -20.0, 20.0),
+                ],
+                columns: vec![next(), next(), next(), next()],
+            },
+        ],
+        confusions: Vec::new(),
+        plot_x,
+        plot_labels: ("reading in the session", "combined signal, µV"),
+    })
+}

@@ -1,0 +1,338 @@
+//! The workflow's outputs: `report.json` (the contract of issue 8),
+//! `report.md` for a person, and `fit.svg`, measured against the model
+//! before and after on a held-out run.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use serde_json::{Map, Value, json};
+
+use super::{Analysis, Dataset, Estimate, Problem, Verdict};
+
+fn params_json(ps: &[(&'static str, Estimate)]) -> Value {
+    let mut m = Map::new();
+    for (name, e) in ps {
+        m.insert(
+            (*name).to_string(),
+            json!({"value": e.value, "stderr": e.stderr}),
+        );
+    }
+    Value::Object(m)
+}
+
+/// report.json as a value.
+pub fn json(p: &Problem, a: &Analysis) -> Value {
+    json!({
+        "kind": p.kind.name(),
+        "verdict": a.verdict,
+        "accepted": a.accepted.iter().map(|x| json!({
+            "effect": x.effect,
+            "parameters": params_json(&x.params),
+            "delta_bic": x.delta_bic,
+            "heldout_before": x.heldout_before,
+            "heldout_after": x.heldout_after,
+            "heldout_reduction_ci95": [x.reduction_ci95.0, x.reduction_ci95.1],
+        })).collect::<Vec<_>>(),
+        "runner_up": a.runner_up.map(|(e, d)| json!({"effect": e, "delta_bic": d})),
+        "ambiguous_between": a.ambiguous_between,
+        "discriminating_measurement": a.discriminating_measurement,
+        "base_parameters": params_json(&a.base_params),
+        "gap": {
+            "metric": p.metric,
+            "train_before": a.gap[0],
+            "train_after": a.gap[1],
+            "heldout_before": a.gap[2],
+            "heldout_after": a.gap[3],
+            "heldout_reduction_ci95": [a.gap_reduction_ci95.0, a.gap_reduction_ci95.1],
+        },
+        "where": a.where_.iter().map(|(run, region, r)| json!({
+            "run": run, "region": region, "residual": r,
+        })).collect::<Vec<_>>(),
+    })
+}
+
+/// The held-out observations plotted: the (run, side or signal) group with
+/// the largest drop in squared residual, in time order.
+fn plot_group(p: &Problem, a: &Analysis) -> (String, Vec<usize>) {
+    let mut groups: Vec<(String, Vec<usize>)> = Vec::new();
+    for i in 0..p.y.len() {
+        if !a.heldout_runs.contains(&p.run_of[i]) {
+            continue;
+        }
+        let head = p.region_of[i].split(',').next().unwrap_or("").to_string();
+        let key = format!("{}: {head}", p.runs[p.run_of[i]]);
+        match groups.iter_mut().find(|g| g.0 == key) {
+            Some(g) => g.1.push(i),
+            None => groups.push((key, vec![i])),
+        }
+    }
+    let score = |g: &[usize]| -> f64 {
+        g.iter()
+            .map(|&i| a.resid_before[i].powi(2) - a.resid_after[i].powi(2))
+            .sum::<f64>()
+            + 1e-9 * g.iter().map(|&i| a.resid_before[i].powi(2)).sum::<f64>()
+    };
+    groups
+        .into_iter()
+        .max_by(|x, y| score(&x.1).total_cmp(&score(&y.1)))
+        .unwrap_or_default()
+}
+
+/// Draws measured vs model before and after (top) and the residuals
+/// (bottom) of `idx`.
+///
+/// # Errors
+/// A message when no font is found or the SVG cannot be written.
+pub fn plot(
+    p: &Problem,
+    a: &Analysis,
+    title: &str,
+    idx: &[usize],
+    out: &Path,
+) -> Result<(), String> {
+    use plotters::prelude::*;
+    crate::plot::register_font()?;
+    let xs: Vec<f64> = idx.iter().map(|&i| p.plot_x[i]).collect();
+    let meas: Vec<f64> = idx.iter().map(|&i| p.y[i]).collect();
+    let before: Vec<f64> = idx.iter().map(|&i| p.y[i] - a.resid_before[i]).collect();
+    let after: Vec<f64> = idx.iter().map(|&i| p.y[i] - a.resid_after[i]).collect();
+    let rb: Vec<f64> = idx.iter().map(|&i| a.resid_before[i]).collect();
+    let ra: Vec<f64> = idx.iter().map(|&i| a.resid_after[i]).collect();
+    let span = |v: &[&[f64]]| {
+        let lo = v
+            .iter()
+            .flat_map(|s| s.iter())
+            .copied()
+            .fold(f64::INFINITY, f64::min);
+        let hi = v
+            .iter()
+            .flat_map(|s| s.iter())
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
+        let pad = ((hi - lo) * 0.05).max(1e-9);
+        (lo - pad)..(hi + pad)
+    };
+    let xr = span(&[&xs]);
+    let root = SVGBackend::new(out, (900, 800)).into_drawing_area();
+    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+        root.fill(&WHITE)?;
+        let (top, bottom) = root.split_vertically(480);
+        let mut c = ChartBuilder::on(&top)
+            .caption(title, ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(xr.clone(), span(&[&meas, &before, &after]))?;
+        c.configure_mesh()
+            .x_desc(p.plot_labels.0)
+            .y_desc(p.plot_labels.1)
+            .draw()?;
+        c.draw_series(
+            xs.iter()
+                .zip(&meas)
+                .map(|(&x, &y)| Circle::new((x, y), 2, BLACK.filled())),
+        )?
+        .label("measured")
+        .legend(|(x, y)| Circle::new((x, y), 3, BLACK.filled()));
+        c.draw_series(LineSeries::new(
+            xs.iter().copied().zip(before.iter().copied()),
+            RGBColor(230, 120, 20).stroke_width(2),
+        ))?
+        .label("base model")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(230, 120, 20)));
+        c.draw_series(LineSeries::new(
+            xs.iter().copied().zip(after.iter().copied()),
+            RGBColor(30, 90, 200).stroke_width(2),
+        ))?
+        .label("with the effects added")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(30, 90, 200)));
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperLeft)
+            .label_font(("sans-serif", 15))
+            .draw()?;
+        let mut r = ChartBuilder::on(&bottom)
+            .caption(
+                format!("residual (measured − model), {}", p.unit),
+                ("sans-serif", 16),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(xr.clone(), span(&[&rb, &ra]))?;
+        r.configure_mesh().x_desc(p.plot_labels.0).draw()?;
+        r.draw_series(
+            xs.iter()
+                .zip(&rb)
+                .map(|(&x, &y)| Circle::new((x, y), 2, RGBColor(230, 120, 20).filled())),
+        )?;
+        r.draw_series(
+            xs.iter()
+                .zip(&ra)
+                .map(|(&x, &y)| Circle::new((x, y), 2, RGBColor(30, 90, 200).filled())),
+        )?;
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| format!("{}: {e}", out.display()))
+}
+
+fn fmt_params(ps: &[(&'static str, Estimate)]) -> String {
+    ps.iter()
+        .map(|(n, e)| format!("`{n}` = {:.4} ± {:.4}", e.value, e.stderr))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// report.md.
+pub fn markdown(
+    d: &Dataset,
+    p: &Problem,
+    a: &Analysis,
+    plot_file: &str,
+    plot_what: &str,
+) -> String {
+    let mut s = String::new();
+    let u = p.unit;
+    let verdict = match a.verdict {
+        Verdict::Accepted => "accepted",
+        Verdict::Ambiguous => "ambiguous",
+        Verdict::None => "none",
+    };
+    let _ = writeln!(s, "# Discrepancy report: {}\n", p.kind.name());
+    let _ = writeln!(s, "**Verdict: {verdict}.** {}.\n", a.stop_reason);
+    let _ = writeln!(s, "## Data\n\n| run | protocol | role |\n|---|---|---|");
+    for (i, r) in d.runs.iter().enumerate() {
+        let role = if a.heldout_runs.contains(&i) {
+            "held out"
+        } else {
+            "training"
+        };
+        let _ = writeln!(s, "| {} | {} | {role} |", r.name, r.protocol);
+    }
+    let _ = writeln!(
+        s,
+        "\nBase model: {}; {}.\n",
+        p.base.signature,
+        fmt_params(&a.base_params)
+    );
+    let _ = writeln!(
+        s,
+        "## Where the base model disagrees\n\n| run | region | RMS residual, {u} |\n|---|---|---|"
+    );
+    for (run, region, r) in &a.where_ {
+        let _ = writeln!(s, "| {run} | {region} | {r:.4} |");
+    }
+    let _ = writeln!(s, "\n## Steps\n");
+    for (k, g) in a.gates.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "Step {}: residual RMS {:.4} {u}, noise (neighbour differences) {:.4} {u}, smoothness {:.3} (1 = white), permutation p = {:.4} → {}.\n",
+            k + 1,
+            g.rms,
+            g.noise,
+            g.smoothness,
+            g.p_value,
+            if g.structure {
+                "structure beyond the noise"
+            } else {
+                "within the noise"
+            }
+        );
+        if let Some(step) = a.steps.get(k) {
+            let _ = writeln!(
+                s,
+                "| candidate | signature | ΔBIC | physical | parameters |\n|---|---|---|---|---|"
+            );
+            for c in step {
+                let sig = p
+                    .candidates
+                    .iter()
+                    .find(|e| e.name == c.effect)
+                    .map_or("", |e| e.signature);
+                let _ = writeln!(
+                    s,
+                    "| {} | {sig} | {:.1} | {} | {} |",
+                    c.effect,
+                    c.delta_bic,
+                    if c.physical { "yes" } else { "no" },
+                    fmt_params(&c.params)
+                );
+            }
+            let _ = writeln!(s);
+        }
+    }
+    if !a.accepted.is_empty() {
+        let _ = writeln!(s, "## Effects added\n");
+        for x in &a.accepted {
+            let _ = writeln!(
+                s,
+                "- **{}**: ΔBIC {:.1}; held-out RMS {:.4} → {:.4} {u} ({:.0} % less, 95 % interval {:.0} … {:.0} %); {}.",
+                x.effect,
+                x.delta_bic,
+                x.heldout_before,
+                x.heldout_after,
+                100.0 * (1.0 - x.heldout_after / x.heldout_before),
+                100.0 * x.reduction_ci95.0,
+                100.0 * x.reduction_ci95.1,
+                fmt_params(&x.params)
+            );
+        }
+        let _ = writeln!(s);
+    }
+    if !a.ambiguous_between.is_empty() {
+        let _ = writeln!(
+            s,
+            "## Ambiguous\n\n{} explain the data alike.{}\n",
+            a.ambiguous_between
+                .iter()
+                .map(|e| format!("`{e}`"))
+                .collect::<Vec<_>>()
+                .join(" and "),
+            a.discriminating_measurement
+                .map_or(String::new(), |m| format!(
+                    " To tell them apart, measure {m}."
+                ))
+        );
+    }
+    let _ = writeln!(
+        s,
+        "## Gap ({})\n\n| | before | after |\n|---|---|---|\n| training runs | {:.4} | {:.4} |\n| held-out runs | {:.4} | {:.4} |\n\nHeld-out reduction {:.0} % (95 % block-bootstrap interval {:.0} … {:.0} %).\n",
+        p.metric,
+        a.gap[0],
+        a.gap[1],
+        a.gap[2],
+        a.gap[3],
+        100.0 * (1.0 - a.gap[3] / a.gap[2].max(1e-300)),
+        100.0 * a.gap_reduction_ci95.0,
+        100.0 * a.gap_reduction_ci95.1,
+    );
+    let _ = writeln!(s, "![{plot_what}]({plot_file})\n\n{plot_what}.");
+    s
+}
+
+/// Writes report.json, report.md and fit.svg into `out`.
+///
+/// # Errors
+/// A message for an I/O failure or a missing font.
+pub fn write(d: &Dataset, p: &Problem, a: &Analysis, out: &Path) -> Result<(), String> {
+    let io = |f: &Path, e: std::io::Error| format!("{}: {e}", f.display());
+    let j = out.join("report.json");
+    let text = serde_json::to_string_pretty(&json(p, a)).map_err(|e| e.to_string())?;
+    std::fs::write(&j, text + "\n").map_err(|e| io(&j, e))?;
+    let (what, idx) = plot_group(p, a);
+    let plot_what = format!(
+        "Held-out {what}: measured, base model and model with the effects added (top); residuals (bottom, orange before, blue after)"
+    );
+    plot(
+        p,
+        a,
+        &format!("Held-out {what}"),
+        &idx,
+        &out.join("fit.svg"),
+    )?;
+    let m = out.join("report.md");
+    std::fs::write(&m, markdown(d, p, a, "fit.svg", &plot_what)).map_err(|e| io(&m, e))?;
+    Ok(())
+}

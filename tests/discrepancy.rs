@@ -1,0 +1,300 @@
+//! `recoater discrepancy` as a subprocess on generated datasets (issue 8):
+//! the report contract, bad datasets, and a reduced blind matrix — every
+//! effect hidden alone at a small and a large magnitude at two noise
+//! levels, negative controls, hysteresis vs creep without holds, and two
+//! effects together. The harness keeps the truth; the workflow sees files.
+//! The full matrix is the ignored test in `tests/discrepancy_matrix.rs`.
+
+use std::path::Path;
+use std::process::Command;
+
+use recoater::discrepancy::synth::{Hidden, Truth, unit_residual};
+use serde_json::Value;
+
+fn discrepancy(dataset: &Path, out: &Path, seed: u64) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .arg("discrepancy")
+        .arg(dataset)
+        .arg("--out")
+        .arg(out)
+        .args(["--seed", &seed.to_string()])
+        .output()
+        .unwrap()
+}
+
+/// Runs the CLI on `truth` and returns report.json.
+fn report(truth: &Truth, seed: u64) -> Value {
+    let d = tempfile::tempdir().unwrap();
+    let data = d.path().join("data");
+    let out = d.path().join("report");
+    std::fs::create_dir_all(&data).unwrap();
+    truth.write(&data, seed).unwrap();
+    let start = std::time::Instant::now();
+    let o = discrepancy(&data, &out, seed);
+    assert!(
+        start.elapsed().as_secs_f64() < 30.0,
+        "a dataset of a few thousand rows must finish within 30 s"
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in ["report.md", "fit.svg"] {
+        assert!(out.join(f).is_file(), "{f} written");
+    }
+    let text = std::fs::read_to_string(out.join("report.json")).unwrap();
+    if let Ok(keep) = std::env::var("DISCREPANCY_KEEP") {
+        // For a look at a failing case: the dataset and its report.
+        let _ = std::fs::rename(d.path(), Path::new(&keep).join(format!("seed{seed}")));
+    }
+    serde_json::from_str(&text).unwrap()
+}
+
+fn accepted(r: &Value) -> Vec<String> {
+    r["accepted"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["effect"].as_str().unwrap().to_string())
+        .collect()
+}
+
+fn single(h: Hidden, noise: f64, multiple: f64, seed: u64) -> (Truth, Value) {
+    let mut t = Truth::base(h.is_positioner(), noise);
+    t.hide(h, multiple * noise / unit_residual(h, true));
+    let r = report(&t, seed);
+    (t, r)
+}
+
+/// One effect alone, small (2× detection limit) and large (10×), at two
+/// noise levels: the verdict names it, the held-out gap shrinks ≥ 30 %, and
+/// its parameters are near the truth.
+fn single_matrix(h: Hidden, noises: [f64; 2]) -> (usize, usize) {
+    let (mut cases, mut correct, mut covered, mut params) = (0, 0, 0, 0);
+    for noise in noises {
+        for multiple in [2.0, 10.0] {
+            let (t, r) = single(h, noise, multiple, 11 + cases);
+            cases += 1;
+            assert_ne!(
+                r["verdict"], "ambiguous",
+                "{h:?} ×{multiple} at {noise}: {r}"
+            );
+            if r["verdict"] == "accepted" {
+                assert_eq!(accepted(&r), vec![h.name()], "{r}");
+                correct += 1;
+                let a = &r["accepted"][0];
+                let red = 1.0
+                    - a["heldout_after"].as_f64().unwrap() / a["heldout_before"].as_f64().unwrap();
+                assert!(red >= 0.3, "{r}");
+                let ps = a["parameters"].as_object().unwrap();
+                for (truth, (_, e)) in t.params(h).iter().zip(ps) {
+                    params += 1;
+                    let (v, se) = (e["value"].as_f64().unwrap(), e["stderr"].as_f64().unwrap());
+                    assert!(se > 0.0);
+                    if (truth - v).abs() <= 1.96 * se {
+                        covered += 1;
+                    }
+                    // Within 4 standard errors always.
+                    assert!(
+                        (truth - v).abs() <= 4.0 * se,
+                        "{h:?}: {truth} vs {v} ± {se}"
+                    );
+                }
+            } else {
+                // Only the small magnitude may be missed.
+                assert_eq!(multiple, 2.0, "{h:?} at {noise}: {r}");
+            }
+        }
+    }
+    assert!(correct >= 3, "{h:?}: {correct}/{cases}");
+    (covered, params)
+}
+
+/// Coverage over all single effects: the truth inside the reported 95 %
+/// interval for at least 80 % of the parameters of this small matrix (the
+/// full matrix measures it properly).
+fn coverage(hidden: [Hidden; 3], noises: [f64; 2]) {
+    let (mut covered, mut params) = (0, 0);
+    for h in hidden {
+        let (c, n) = single_matrix(h, noises);
+        covered += c;
+        params += n;
+    }
+    assert!(covered * 10 >= params * 8, "{covered}/{params} covered");
+}
+
+#[test]
+fn positioner_effects_alone_are_found() {
+    coverage(
+        [Hidden::Hysteresis, Hidden::Creep, Hidden::SideAsymmetry],
+        [0.05, 0.2],
+    );
+}
+
+#[test]
+fn force_effects_alone_are_found() {
+    coverage(
+        [Hidden::ZeroDrift, Hidden::Crosstalk, Hidden::LoadPosition],
+        [0.02, 0.1],
+    );
+}
+
+/// Negative controls: nothing hidden → `none` (≥ 95 % of seeds; with 10
+/// seeds per kind at most one miss is allowed).
+#[test]
+fn nothing_hidden_gives_none() {
+    for (positioner, noise) in [(true, 0.1), (false, 0.05)] {
+        let mut none = 0;
+        for seed in 0..10 {
+            let r = report(&Truth::base(positioner, noise), 100 + seed);
+            if r["verdict"] == "none" {
+                none += 1;
+                assert!(accepted(&r).is_empty());
+            }
+        }
+        assert!(none >= 9, "positioner {positioner}: none in {none}/10");
+    }
+}
+
+/// Hysteresis and creep on sweeps without holds: `ambiguous`, naming both
+/// and the measurement that separates them; never a confident wrong answer.
+#[test]
+fn hysteresis_and_creep_without_holds_are_ambiguous() {
+    for (h, seed) in [(Hidden::Hysteresis, 1), (Hidden::Creep, 2)] {
+        let mut t = Truth::base(true, 0.1);
+        if let Truth::Positioner(p) = &mut t {
+            p.holds = false;
+        }
+        t.hide(h, 10.0 * 0.1 / unit_residual(h, false));
+        let r = report(&t, seed);
+        assert_eq!(r["verdict"], "ambiguous", "{h:?}: {r}");
+        let between: Vec<&str> = r["ambiguous_between"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap())
+            .collect();
+        assert!(
+            between.contains(&"hysteresis") && between.contains(&"creep"),
+            "{r}"
+        );
+        assert!(
+            r["discriminating_measurement"]
+                .as_str()
+                .unwrap()
+                .contains("holds")
+        );
+    }
+}
+
+/// Two effects hidden together → both accepted, in either order.
+#[test]
+fn two_effects_together_are_both_accepted() {
+    for (pair, noise, seed) in [
+        ([Hidden::Hysteresis, Hidden::SideAsymmetry], 0.1, 21),
+        ([Hidden::Crosstalk, Hidden::LoadPosition], 0.05, 22),
+    ] {
+        let mut t = Truth::base(pair[0].is_positioner(), noise);
+        for h in pair {
+            t.hide(h, 10.0 * noise / unit_residual(h, true));
+        }
+        let r = report(&t, seed);
+        assert_eq!(r["verdict"], "accepted", "{r}");
+        let mut got = accepted(&r);
+        got.sort();
+        let mut want: Vec<String> = pair.iter().map(|h| h.name().to_string()).collect();
+        want.sort();
+        assert_eq!(got, want, "{r}");
+    }
+}
+
+/// The report's fields, exactly as issue 8 gives them.
+#[test]
+fn report_follows_the_contract() {
+    let (_, r) = single(Hidden::Hysteresis, 0.1, 10.0, 3);
+    assert_eq!(r["kind"], "positioner");
+    assert_eq!(r["verdict"], "accepted");
+    let a = &r["accepted"][0];
+    assert_eq!(a["effect"], "hysteresis");
+    let p = &a["parameters"]["preisach_um"];
+    assert!(p["value"].is_f64() && p["stderr"].is_f64());
+    for k in ["delta_bic", "heldout_before", "heldout_after"] {
+        assert!(a[k].is_f64(), "{k}");
+    }
+    assert!(r["runner_up"]["effect"].is_string() && r["runner_up"]["delta_bic"].is_f64());
+    assert!(r["ambiguous_between"].as_array().unwrap().is_empty());
+    assert_eq!(r["gap"]["metric"], "rms_um");
+    for k in [
+        "train_before",
+        "train_after",
+        "heldout_before",
+        "heldout_after",
+    ] {
+        assert!(r["gap"][k].is_f64(), "{k}");
+    }
+    let w = &r["where"][0];
+    assert!(w["run"].is_string() && w["region"].is_string() && w["residual"].is_f64());
+    // Hysteresis shows on the falling branches.
+    assert!(w["region"].as_str().unwrap().contains("falling"), "{r}");
+}
+
+fn bad(dir: &Path) -> String {
+    let out = dir.join("out");
+    let o = discrepancy(dir, &out, 0);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn bad_datasets_exit_2_naming_file_line_and_column() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path();
+    // No dataset.json.
+    assert!(bad(p).contains("dataset.json"));
+    // Not JSON.
+    std::fs::write(
+        p.join("dataset.json"),
+        "{\n  \"kind\": \"positioner\",\n  \"runs\": [,]\n}",
+    )
+    .unwrap();
+    let e = bad(p);
+    assert!(e.contains("dataset.json:3:") && e.contains("col "), "{e}");
+    // Unknown kind.
+    std::fs::write(p.join("dataset.json"), "{\"kind\": \"dem\", \"runs\": []}").unwrap();
+    let e = bad(p);
+    assert!(
+        e.contains("dataset.json:1:") && e.contains("unknown variant"),
+        "{e}"
+    );
+    // Powder: not supported yet.
+    std::fs::write(
+        p.join("dataset.json"),
+        "{\n\"kind\": \"powder\",\n\"runs\": [{\"file\": \"observations.csv\", \"protocol\": \"\"}]}",
+    )
+    .unwrap();
+    let e = bad(p);
+    assert!(
+        e.contains("dataset.json:2:") && e.contains("not supported yet"),
+        "{e}"
+    );
+    // A missing run file.
+    std::fs::write(
+        p.join("dataset.json"),
+        "{\"kind\": \"force\",\n \"runs\": [{\"file\": \"a.csv\", \"protocol\": \"\"},\n {\"file\": \"b.csv\", \"protocol\": \"\"}]}",
+    )
+    .unwrap();
+    std::fs::write(p.join("a.csv"), "t_s\n").unwrap();
+    let e = bad(p);
+    assert!(e.contains("dataset.json:3:") && e.contains("b.csv"), "{e}");
+    // A malformed CSV: the run file, its line and its column.
+    std::fs::write(
+        p.join("b.csv"),
+        "t_s,mass_g,axis,position,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv\n0,0,normal,0,0,0,0,0\n20,10,normal,0,x,0,0,0\n",
+    )
+    .unwrap();
+    std::fs::copy(p.join("b.csv"), p.join("a.csv")).unwrap();
+    let e = bad(p);
+    assert!(e.contains("a.csv:3: column `normal_left_uv`"), "{e}");
+}
