@@ -129,13 +129,13 @@ fn blind_matrix() {
         };
         let unit = recoater::discrepancy::synth::unit_residual(h, true);
         for (mi, mult) in [2.0, 10.0].into_iter().enumerate() {
-            for noise in noises {
+            for (ni, noise) in noises.into_iter().enumerate() {
                 let mut tally = Tally::default();
                 for s in 0..seeds {
                     let mut t = Truth::base(h.is_positioner(), noise);
                     let jitter = 0.9 + 0.2 * ((s * 7919 % 101) as f64 / 100.0);
                     t.hide(h, mult * jitter * noise / unit);
-                    let (a, secs) = timed(&t, 1000 + s);
+                    let (a, secs) = timed(&t, 1000 + 100 * ni as u64 + s);
                     tally.add(&a, &t, &[h], secs);
                     all_single.add(&a, &t, &[h], secs);
                 }
@@ -157,10 +157,10 @@ fn blind_matrix() {
         let mut none = 0;
         let mut n = 0;
         let mut slow: f64 = 0.0;
-        for noise in noises {
+        for (ni, noise) in noises.into_iter().enumerate() {
             for s in 0..seeds * 3 {
                 let t = Truth::base(positioner, noise);
-                let (a, secs) = timed(&t, 5000 + s);
+                let (a, secs) = timed(&t, 5000 + 1000 * ni as u64 + s);
                 slow = slow.max(secs);
                 n += 1;
                 if a.verdict == Verdict::None {
@@ -179,14 +179,14 @@ fn blind_matrix() {
     for h in [Hidden::Hysteresis, Hidden::Creep] {
         let unit = recoater::discrepancy::synth::unit_residual(h, false);
         let (mut amb, mut wrong, mut n) = (0, 0, 0);
-        for noise in POSITIONER_NOISE_UM {
+        for (ni, noise) in POSITIONER_NOISE_UM.into_iter().enumerate() {
             for s in 0..seeds {
                 let mut t = Truth::base(true, noise);
                 if let Truth::Positioner(p) = &mut t {
                     p.holds = false;
                 }
                 t.hide(h, 10.0 * noise / unit);
-                let (a, _) = timed(&t, 7000 + s);
+                let (a, _) = timed(&t, 7000 + 100 * ni as u64 + s);
                 n += 1;
                 if a.verdict == Verdict::Ambiguous
                     && a.ambiguous_between.contains(&"hysteresis")
@@ -218,14 +218,14 @@ fn blind_matrix() {
             FORCE_NOISE_UV
         };
         let mut tally = Tally::default();
-        for noise in noises {
+        for (ni, noise) in noises.into_iter().enumerate() {
             for s in 0..seeds {
                 let mut t = Truth::base(positioner, noise);
                 for h in pair {
                     let unit = recoater::discrepancy::synth::unit_residual(h, true);
                     t.hide(h, 10.0 * noise / unit);
                 }
-                let (a, secs) = timed(&t, 9000 + s);
+                let (a, secs) = timed(&t, 9000 + 100 * ni as u64 + s);
                 tally.add(&a, &t, &pair, secs);
             }
         }

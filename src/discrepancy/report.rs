@@ -113,6 +113,9 @@ pub fn plot(
         (lo - pad)..(hi + pad)
     };
     let xr = span(&[&xs]);
+    // At most about 600 markers per series keeps the SVG small; the lines
+    // use every sample.
+    let every = idx.len().div_ceil(600).max(1);
     let root = SVGBackend::new(out, (900, 800)).into_drawing_area();
     let draw = || -> Result<(), Box<dyn std::error::Error>> {
         root.fill(&WHITE)?;
@@ -130,6 +133,7 @@ pub fn plot(
         c.draw_series(
             xs.iter()
                 .zip(&meas)
+                .step_by(every)
                 .map(|(&x, &y)| Circle::new((x, y), 2, BLACK.filled())),
         )?
         .label("measured")
@@ -165,11 +169,13 @@ pub fn plot(
         r.draw_series(
             xs.iter()
                 .zip(&rb)
+                .step_by(every)
                 .map(|(&x, &y)| Circle::new((x, y), 2, RGBColor(230, 120, 20).filled())),
         )?;
         r.draw_series(
             xs.iter()
                 .zip(&ra)
+                .step_by(every)
                 .map(|(&x, &y)| Circle::new((x, y), 2, RGBColor(30, 90, 200).filled())),
         )?;
         root.present()?;
@@ -201,7 +207,7 @@ pub fn markdown(
         Verdict::None => "none",
     };
     let _ = writeln!(s, "# Discrepancy report: {}\n", p.kind.name());
-    let _ = writeln!(s, "**Verdict: {verdict}.** {}.\n", a.stop_reason);
+    let _ = writeln!(s, "**Verdict: {verdict}.** Stopped: {}.\n", a.stop_reason);
     let _ = writeln!(s, "## Data\n\n| run | protocol | role |\n|---|---|---|");
     for (i, r) in d.runs.iter().enumerate() {
         let role = if a.heldout_runs.contains(&i) {
