@@ -158,7 +158,51 @@ fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         ))
         .routes(routes!(calibration::confirm))
         .routes(routes!(calibration::sim_place, calibration::sim_clear))
+        .routes(routes!(discrepancy))
         .routes(routes!(openapi_json))
+}
+
+/// Body of `POST /api/v1/discrepancy`.
+#[derive(serde::Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DiscrepancyRequest {
+    /// dataset.json's fields, every run with its file's text in `content`:
+    /// `{"kind": "positioner", "runs": [{"file": "a.csv", "protocol": "…", "content": "t_s,…"}]}`.
+    #[schema(value_type = Object)]
+    pub dataset: serde_json::Value,
+    /// Seed of the permutation test and the bootstrap (default 0).
+    #[serde(default)]
+    pub seed: u64,
+}
+
+#[utoipa::path(post, path = "/api/v1/discrepancy", tag = "runs", summary = "Run the discrepancy workflow on a dataset",
+    request_body(content = DiscrepancyRequest, description = "The dataset inline"),
+    responses((status = 200, description = "report.json, with `id` and `report_dir` (under DATA_DIR/discrepancy)", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why (a bad dataset: 422 with file, line and column)", body = ErrorBody)))]
+async fn discrepancy(
+    State(s): State<AppState>,
+    body: axum::body::Bytes,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let req: DiscrepancyRequest = serde_json::from_slice(&body).map_err(|e| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!("invalid request body: {e}"),
+        )
+    })?;
+    let root = s.runs.data_dir().join("discrepancy");
+    // The fit is CPU work of up to seconds: off the async workers.
+    let r = tokio::task::spawn_blocking(move || {
+        crate::discrepancy::run_inline(&root, &req.dataset, req.seed)
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    r.map(Json).map_err(|f| {
+        let status = if f.code == 2 {
+            StatusCode::UNPROCESSABLE_ENTITY
+        } else {
+            StatusCode::INTERNAL_SERVER_ERROR
+        };
+        ApiError::new(status, f.message)
+    })
 }
 
 /// The OpenAPI 3 document of this API.

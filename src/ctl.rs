@@ -414,3 +414,43 @@ pub fn watch(base: &str, token: Option<&str>, limit: Option<usize>) -> Result<St
         }
     }
 }
+
+/// `ctl discrepancy DATASET_DIR [--out REPORT.json] [--seed N]`: sends the
+/// dataset to `POST /api/v1/discrepancy` and prints the verdict; `--out`
+/// keeps report.json.
+///
+/// # Errors
+/// Code 2 for a bad dataset (checked here first, then by the daemon).
+pub fn discrepancy(
+    c: &Client,
+    dataset: &Path,
+    out: Option<&Path>,
+    seed: u64,
+) -> Result<String, Failure> {
+    let inline = crate::discrepancy::read_inline(dataset).map_err(|f| (f.code, f.message))?;
+    let r = c.post(
+        "/api/v1/discrepancy",
+        &json!({"dataset": inline, "seed": seed}),
+    )?;
+    if let Some(out) = out {
+        let text = serde_json::to_string_pretty(&r).map_err(|e| (1, e.to_string()))?;
+        std::fs::write(out, text + "\n").map_err(|e| (1, format!("{}: {e}", out.display())))?;
+    }
+    let effects: Vec<&str> = r["accepted"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x["effect"].as_str()).collect())
+        .unwrap_or_default();
+    Ok(format!(
+        "verdict {}{}; held-out {} {:.4} → {:.4}; report in {} on the daemon",
+        r["verdict"].as_str().unwrap_or("?"),
+        if effects.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", effects.join(", "))
+        },
+        r["gap"]["metric"].as_str().unwrap_or(""),
+        r["gap"]["heldout_before"].as_f64().unwrap_or(f64::NAN),
+        r["gap"]["heldout_after"].as_f64().unwrap_or(f64::NAN),
+        r["report_dir"].as_str().unwrap_or("?")
+    ))
+}

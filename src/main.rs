@@ -149,6 +149,18 @@ enum CtlCmd {
         /// The sequence file (TOML; see config/sequences/).
         file: PathBuf,
     },
+    /// Run the discrepancy workflow on a dataset directory in the daemon
+    /// (`POST /api/v1/discrepancy`).
+    Discrepancy {
+        /// Directory holding `dataset.json` and the run files.
+        dataset: PathBuf,
+        /// Also write report.json here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Seed of the permutation test and the bootstrap.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Print the live stream.
     Watch {
         /// Stop after this many messages.
@@ -201,6 +213,9 @@ fn ctl_cmd(url: &str, token: Option<String>, c: CtlCmd) -> Result<String, (u8, S
         CtlCmd::Stop => ctl::stop(&client),
         CtlCmd::Calibrate { file } => ctl::calibrate(&client, file.as_deref()),
         CtlCmd::Sequence { file } => ctl::sequence(&client, &file),
+        CtlCmd::Discrepancy { dataset, out, seed } => {
+            ctl::discrepancy(&client, &dataset, out.as_deref(), seed)
+        }
         CtlCmd::Watch { .. } => unreachable!("handled above"),
     }
 }

@@ -5,6 +5,8 @@
 //! effects together. The harness keeps the truth; the workflow sees files.
 //! The full matrix is the ignored test in `tests/discrepancy_matrix.rs`.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -297,4 +299,63 @@ fn bad_datasets_exit_2_naming_file_line_and_column() {
     std::fs::copy(p.join("b.csv"), p.join("a.csv")).unwrap();
     let e = bad(p);
     assert!(e.contains("a.csv:3: column `normal_left_uv`"), "{e}");
+}
+
+/// `POST /api/v1/discrepancy` and `recoater ctl discrepancy` on a running
+/// daemon: the same report as the command, and a bad dataset refused with
+/// 422 naming the file.
+#[test]
+fn the_daemon_runs_the_workflow_on_a_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let mut t = Truth::base(false, 0.05);
+    t.hide(
+        Hidden::Crosstalk,
+        10.0 * 0.05 / unit_residual(Hidden::Crosstalk, true),
+    );
+    t.write(&data, 5).unwrap();
+    let d = common::Daemon::start(&dir.path().join("daemon"), 5.0);
+    let o = Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .args(["ctl", "--url", &d.url("")])
+        .arg("discrepancy")
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.path().join("report.json"))
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{text}");
+    assert!(text.contains("verdict accepted (crosstalk)"), "{text}");
+    let r: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(r["kind"], "force");
+    assert!(
+        Path::new(r["report_dir"].as_str().unwrap())
+            .join("fit.svg")
+            .is_file()
+    );
+    let bad = serde_json::json!({"dataset": {"kind": "force", "runs": [
+        {"file": "a.csv", "protocol": "", "content": "t_s,mass_g\n0,x\n"},
+        {"file": "b.csv", "protocol": "", "content": "t_s,mass_g\n0,x\n"}]}});
+    let resp = d.post_json("/api/v1/discrepancy", &bad);
+    assert_eq!(resp.status().as_u16(), 422);
+    let body: Value = resp.json().unwrap();
+    assert!(
+        body["error"]
+            .as_str()
+            .unwrap()
+            .contains("a.csv:1: column `axis`"),
+        "{body}"
+    );
+    let escape = serde_json::json!({"dataset": {"kind": "force", "runs": [
+        {"file": "../x.csv", "protocol": "", "content": ""}]}});
+    assert_eq!(
+        d.post_json("/api/v1/discrepancy", &escape)
+            .status()
+            .as_u16(),
+        422
+    );
 }

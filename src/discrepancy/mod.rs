@@ -916,6 +916,106 @@ pub fn run_cmd(dataset: &Path, out: &Path, seed: u64) -> Result<String, Failure>
     ))
 }
 
+/// A run file name the daemon accepts from a request: letters, digits,
+/// `.`, `_`, `-`, not starting with `.` — so a run can only name a file
+/// inside its own dataset directory.
+fn safe_name(name: &str) -> bool {
+    !name.is_empty()
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
+}
+
+/// Runs the workflow on a dataset sent inline —
+/// `{"kind": …, "runs": [{"file": …, "protocol": …, "content": "CSV text"}]}`
+/// — for `POST /api/v1/discrepancy` and `recoater ctl discrepancy`: the
+/// dataset is written to `root/<id>/data`, the report to
+/// `root/<id>/report`, and report.json is returned with `id` and
+/// `report_dir` added.
+///
+/// # Errors
+/// Code 2 for a bad dataset (file, line and column in the message), 1 for
+/// anything else.
+pub fn run_inline(
+    root: &Path,
+    dataset: &serde_json::Value,
+    seed: u64,
+) -> Result<serde_json::Value, Failure> {
+    let bad = |m: String| Failure {
+        code: 2,
+        message: m,
+    };
+    let other = |m: String| Failure {
+        code: 1,
+        message: m,
+    };
+    let runs = dataset["runs"]
+        .as_array()
+        .ok_or_else(|| bad("dataset: `runs` must be a list".into()))?;
+    let id = format!(
+        "{}-{}",
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis()),
+        std::process::id()
+    );
+    let dir = root.join(&id);
+    let data = dir.join("data");
+    std::fs::create_dir_all(&data).map_err(|e| other(format!("{}: {e}", data.display())))?;
+    let mut listed = Vec::new();
+    for (k, r) in runs.iter().enumerate() {
+        let name = r["file"].as_str().unwrap_or("");
+        if !safe_name(name) {
+            return Err(bad(format!(
+                "dataset: runs[{k}].file {name:?} must be a plain file name (letters, digits, `.`, `_`, `-`)"
+            )));
+        }
+        let content = r["content"].as_str().ok_or_else(|| {
+            bad(format!(
+                "dataset: runs[{k}].content must be the file's text"
+            ))
+        })?;
+        std::fs::write(data.join(name), content).map_err(|e| other(format!("{name}: {e}")))?;
+        listed.push(
+            serde_json::json!({"file": name, "protocol": r["protocol"].as_str().unwrap_or("")}),
+        );
+    }
+    let d = serde_json::json!({"kind": dataset["kind"], "runs": listed});
+    let text = serde_json::to_string_pretty(&d).map_err(|e| other(e.to_string()))?;
+    std::fs::write(data.join("dataset.json"), text).map_err(|e| other(e.to_string()))?;
+    let out = dir.join("report");
+    run_cmd(&data, &out, seed)?;
+    let text =
+        std::fs::read_to_string(out.join("report.json")).map_err(|e| other(e.to_string()))?;
+    let mut v: serde_json::Value = serde_json::from_str(&text).map_err(|e| other(e.to_string()))?;
+    v["id"] = serde_json::json!(id);
+    v["report_dir"] = serde_json::json!(out.display().to_string());
+    Ok(v)
+}
+
+/// Reads a dataset directory into the inline form of [`run_inline`].
+///
+/// # Errors
+/// Code 2 naming dataset.json or a run file that cannot be read.
+pub fn read_inline(dir: &Path) -> Result<serde_json::Value, Failure> {
+    let bad = |e: FileError| Failure {
+        code: 2,
+        message: e.to_string(),
+    };
+    let d = load_dataset(dir).map_err(bad)?;
+    let runs: Vec<serde_json::Value> = d
+        .runs
+        .iter()
+        .map(|r| {
+            let content = std::fs::read_to_string(&r.path)
+                .map_err(|e| bad(err(&r.path, 0, "-", format!("cannot read: {e}"))))?;
+            Ok(serde_json::json!({"file": r.name, "protocol": r.protocol, "content": content}))
+        })
+        .collect::<Result<_, Failure>>()?;
+    Ok(serde_json::json!({"kind": d.kind.name(), "runs": runs}))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
