@@ -11,6 +11,7 @@ pub mod config;
 pub mod ctl;
 pub mod dem_cli;
 pub mod device;
+pub mod discrepancy;
 pub mod force;
 pub mod jobs;
 pub mod metrics;

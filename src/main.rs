@@ -64,6 +64,19 @@ enum Cmd {
         #[command(subcommand)]
         command: recoater::dem_cli::DemCmd,
     },
+    /// Find where measured runs and the project's model disagree, name the
+    /// missing effect, fit it and show the held-out gap shrink
+    /// (docs/discrepancy.md).
+    Discrepancy {
+        /// Directory holding `dataset.json` and the run files.
+        dataset: PathBuf,
+        /// Directory for report.json, report.md and fit.svg.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the permutation test and the bootstrap.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Make API tokens and their hashes for `[[auth.tokens]]`.
     Token {
         #[command(subcommand)]
@@ -142,6 +155,18 @@ enum CtlCmd {
         /// The sequence file (TOML; see config/sequences/).
         file: PathBuf,
     },
+    /// Run the discrepancy workflow on a dataset directory in the daemon
+    /// (`POST /api/v1/discrepancy`).
+    Discrepancy {
+        /// Directory holding `dataset.json` and the run files.
+        dataset: PathBuf,
+        /// Also write report.json here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Seed of the permutation test and the bootstrap.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Print the live stream.
     Watch {
         /// Stop after this many messages.
@@ -194,6 +219,9 @@ fn ctl_cmd(url: &str, token: Option<String>, c: CtlCmd) -> Result<String, (u8, S
         CtlCmd::Stop => ctl::stop(&client),
         CtlCmd::Calibrate { file } => ctl::calibrate(&client, file.as_deref()),
         CtlCmd::Sequence { file } => ctl::sequence(&client, &file),
+        CtlCmd::Discrepancy { dataset, out, seed } => {
+            ctl::discrepancy(&client, &dataset, out.as_deref(), seed)
+        }
         CtlCmd::Watch { .. } => unreachable!("handled above"),
     }
 }
@@ -468,6 +496,18 @@ fn main() -> ExitCode {
             }
         };
     }
+    if let Cmd::Discrepancy { dataset, out, seed } = &cli.command {
+        return match recoater::discrepancy::run_cmd(dataset, out, *seed) {
+            Ok(msg) => {
+                println!("{msg}");
+                ExitCode::SUCCESS
+            }
+            Err(f) => {
+                eprintln!("recoater: {}", f.message);
+                ExitCode::from(f.code)
+            }
+        };
+    }
     if let Cmd::Token { command } = &cli.command {
         return match token_cmd(command) {
             Ok(msg) => {
@@ -503,6 +543,7 @@ fn main() -> ExitCode {
         Cmd::Positioner { .. }
         | Cmd::Force { .. }
         | Cmd::Dem { .. }
+        | Cmd::Discrepancy { .. }
         | Cmd::Token { .. }
         | Cmd::Ctl { .. } => {
             unreachable!("handled above")
