@@ -437,6 +437,23 @@ async fn serve(
         .map_err(|e| e.to_string())
 }
 
+/// Prints a command's message (stdout, if any) or error (stderr) and gives
+/// its exit code.
+fn finish(r: Result<String, (u8, String)>) -> ExitCode {
+    match r {
+        Ok(msg) => {
+            if !msg.is_empty() {
+                println!("{msg}");
+            }
+            ExitCode::SUCCESS
+        }
+        Err((code, msg)) => {
+            eprintln!("recoater: {msg}");
+            ExitCode::from(code)
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let filter =
@@ -461,64 +478,21 @@ fn main() -> ExitCode {
             PosCmd::Simulate { out, seed } => cli::simulate_cmd(out, *seed),
             PosCmd::Plot { model, sweep, out } => cli::plot_cmd(model, sweep, out),
         };
-        return match r {
-            Ok(msg) => {
-                println!("{msg}");
-                ExitCode::SUCCESS
-            }
-            Err(f) => {
-                eprintln!("recoater: {}", f.message);
-                ExitCode::from(f.code)
-            }
-        };
+        return finish(r.map_err(|f| (f.code, f.message)));
     }
     if let Cmd::Force { command } = &cli.command {
-        return match force_cmd(command) {
-            Ok(msg) => {
-                println!("{msg}");
-                ExitCode::SUCCESS
-            }
-            Err((code, msg)) => {
-                eprintln!("recoater: {msg}");
-                ExitCode::from(code)
-            }
-        };
+        return finish(force_cmd(command));
     }
     if let Cmd::Dem { command } = &cli.command {
-        return match recoater::dem_cli::run(command) {
-            Ok(msg) => {
-                println!("{msg}");
-                ExitCode::SUCCESS
-            }
-            Err(f) => {
-                eprintln!("recoater: {}", f.message);
-                ExitCode::from(f.code)
-            }
-        };
+        return finish(recoater::dem_cli::run(command).map_err(|f| (f.code, f.message)));
     }
     if let Cmd::Discrepancy { dataset, out, seed } = &cli.command {
-        return match recoater::discrepancy::run_cmd(dataset, out, *seed) {
-            Ok(msg) => {
-                println!("{msg}");
-                ExitCode::SUCCESS
-            }
-            Err(f) => {
-                eprintln!("recoater: {}", f.message);
-                ExitCode::from(f.code)
-            }
-        };
+        return finish(
+            recoater::discrepancy::run_cmd(dataset, out, *seed).map_err(|f| (f.code, f.message)),
+        );
     }
     if let Cmd::Token { command } = &cli.command {
-        return match token_cmd(command) {
-            Ok(msg) => {
-                println!("{msg}");
-                ExitCode::SUCCESS
-            }
-            Err(msg) => {
-                eprintln!("recoater: {msg}");
-                ExitCode::from(2)
-            }
-        };
+        return finish(token_cmd(command).map_err(|m| (2, m)));
     }
     if let Cmd::Ctl {
         url,
@@ -526,18 +500,7 @@ fn main() -> ExitCode {
         command,
     } = cli.command
     {
-        return match ctl_cmd(&url, token, command) {
-            Ok(msg) => {
-                if !msg.is_empty() {
-                    println!("{msg}");
-                }
-                ExitCode::SUCCESS
-            }
-            Err((code, msg)) => {
-                eprintln!("recoater: {msg}");
-                ExitCode::from(code)
-            }
-        };
+        return finish(ctl_cmd(&url, token, command));
     }
     let result = match cli.command {
         Cmd::Positioner { .. }
