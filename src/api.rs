@@ -577,7 +577,54 @@ async fn home(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiE
 async fn identify(
     State(s): State<AppState>,
 ) -> Result<Json<crate::device::IdentifyReport>, ApiError> {
-    Ok(Json(s.device.identify().await?))
+    // The sweep is a run of its own in the history (kind `identification`).
+    let rec = s
+        .runs
+        .create_kind("identification", None, |r| {
+            r.state = crate::runs::RunState::Running;
+            r.started_at = Some(crate::runs::now_rfc3339());
+        })
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    let out = s.device.identify().await;
+    let stored = s.runs.update(rec.id, |r| {
+        use crate::runs::RunState;
+        r.finished_at = Some(crate::runs::now_rfc3339());
+        match &out {
+            Ok(report) => {
+                r.state = RunState::Completed;
+                r.result = Some(json!(report));
+            }
+            Err(e) => {
+                r.state = match e {
+                    BladeError::Device(m) if m.contains("stopped") => RunState::Aborted,
+                    BladeError::Device(_) => RunState::Fault,
+                    _ => RunState::Aborted,
+                };
+                r.message = Some(match e {
+                    BladeError::Device(m) => m.clone(),
+                    other => format!("not started: {other}"),
+                });
+            }
+        }
+    });
+    if let Err(e) = stored {
+        tracing::error!(run = rec.id, "cannot close the identification run: {e}");
+    }
+    Ok(Json(out?))
+}
+
+/// At shutdown: cancels a calibration session left open and closes its run
+/// (`aborted`); its readings stay on disk.
+pub async fn close_calibration(
+    slot: &tokio::sync::Mutex<Option<crate::calseq::Session>>,
+    runs: &RunStore,
+) {
+    let mut slot = slot.lock().await;
+    if let Some(session) = slot.as_mut().filter(|x| x.is_open()) {
+        session.cancel();
+        session.error = Some("the daemon shut down".into());
+        calibration::sync_run(runs, session);
+    }
 }
 
 /// The scripted weight calibration and the simulated machine's weights.
@@ -594,6 +641,40 @@ mod calibration {
         file: Option<std::path::PathBuf>,
         /// The sequence itself, as TOML text.
         sequence: Option<String>,
+    }
+
+    /// Mirrors a session into its run of the history (kind
+    /// `calibration`): state, and what it produced.
+    pub(super) fn sync_run(runs: &RunStore, session: &Session) {
+        use crate::runs::RunState;
+        let Some(id) = session.run_id else { return };
+        let state = match session.state {
+            SessionState::WaitingForOperator | SessionState::Measuring => RunState::Running,
+            SessionState::Completed => RunState::Completed,
+            SessionState::Failed => RunState::Fault,
+            SessionState::Cancelled => RunState::Aborted,
+        };
+        let stored = runs.update(id, |r| {
+            if r.state.is_final() {
+                return;
+            }
+            r.state = state;
+            if state.is_final() {
+                r.finished_at = Some(crate::runs::now_rfc3339());
+            }
+            r.calibration_id = session.result.as_ref().map(|c| c.calibration_id.clone());
+            r.message.clone_from(&session.error);
+            r.result = Some(json!({
+                "session": session.id,
+                "step": session.step,
+                "steps": session.steps,
+                "readings_file": session.readings_file,
+                "calibration_file": session.result.as_ref().map(|c| c.calibration_file.clone()),
+            }));
+        });
+        if let Err(e) = stored {
+            tracing::error!(run = id, "cannot store the calibration run: {e}");
+        }
     }
 
     fn no_session() -> ApiError {
@@ -652,7 +733,17 @@ mod calibration {
                 format!("cannot create the calibration session: {e}"),
             )
         })?;
-        tracing::info!(session = %session.id, steps = session.steps, "calibration session started");
+        let mut session = session;
+        let run = s
+            .runs
+            .create_kind("calibration", None, |r| {
+                r.state = crate::runs::RunState::Running;
+                r.started_at = Some(crate::runs::now_rfc3339());
+            })
+            .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+        session.run_id = Some(run.id);
+        sync_run(&s.runs, &session);
+        tracing::info!(session = %session.id, run = run.id, steps = session.steps, "calibration session started");
         let body = Json(serde_json::to_value(&session).expect("serialisable"));
         *slot = Some(session);
         Ok((StatusCode::CREATED, body).into_response())
@@ -699,7 +790,9 @@ mod calibration {
         }
         match reading {
             Ok(r) => {
-                if let Err(e) = session.record(r) {
+                let recorded = session.record(r);
+                sync_run(&s.runs, session);
+                if let Err(e) = recorded {
                     return Err(ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e));
                 }
                 if session.state == SessionState::Completed {
@@ -735,6 +828,7 @@ mod calibration {
             ));
         }
         session.cancel();
+        sync_run(&s.runs, session);
         Ok(Json(serde_json::to_value(&*session).expect("serialisable")))
     }
 

@@ -266,6 +266,8 @@ pub struct Session {
     pub readings_file: String,
     /// The fit, once completed.
     pub result: Option<SessionResult>,
+    /// Its run in the history (kind `calibration`), once recorded there.
+    pub run_id: Option<u64>,
     /// Why it failed.
     pub error: Option<String>,
     #[serde(skip)]
@@ -326,6 +328,7 @@ impl Session {
             readings: Vec::new(),
             readings_file: log.name.clone(),
             result: None,
+            run_id: None,
             error: None,
             plan,
             data_dir: data_dir.to_path_buf(),

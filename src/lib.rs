@@ -152,9 +152,11 @@ pub async fn serve(
     };
     let jobs = jobs::Jobs::start(Arc::clone(&runs), device.clone(), time_scale)
         .map_err(|e| ServeError::Backend(format!("job queue: {e}")))?;
+    let calibration: Arc<tokio::sync::Mutex<Option<calseq::Session>>> = Arc::default();
+    let runs_at_exit = Arc::clone(&runs);
     let state = api::AppState {
         jobs: jobs.clone(),
-        calibration: Arc::default(),
+        calibration: Arc::clone(&calibration),
         sim,
         device: device.clone(),
         runs,
@@ -173,6 +175,7 @@ pub async fn serve(
         _ = shutdown => {
             tracing::info!("shutting down: outputs to the safe state");
             jobs.shutdown();
+            api::close_calibration(&calibration, &runs_at_exit).await;
             device.shutdown().await;
             let ended = tokio::time::timeout(SHUTDOWN_GRACE, &mut device_task).await;
             jobs.finish_shutdown().await;

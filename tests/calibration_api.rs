@@ -135,6 +135,14 @@ fn a_guided_weight_sequence_fits_and_stores_a_calibration() {
     }
     // Its leave-one-position-out check is reported.
     assert_eq!(stored["loo"].as_array().unwrap().len(), 3);
+
+    // The session is a run of the history, completed, naming the
+    // calibration it stored.
+    let run = d.get_json(&format!("/api/v1/runs/{}", s["run_id"]));
+    assert_eq!(run["kind"], "calibration");
+    assert_eq!(run["state"], "completed");
+    assert_eq!(run["calibration_id"], result["calibration_id"]);
+    assert_eq!(run["result"]["readings_file"], s["readings_file"]);
 }
 
 #[test]
@@ -185,4 +193,21 @@ fn bad_sequences_and_misplaced_calls_are_refused_and_change_nothing() {
         .path()
         .join(d.get_json(SEQ)["readings_file"].as_str().unwrap());
     assert!(readings.exists());
+    let run = d.get_json(&format!("/api/v1/runs/{}", s["run_id"]));
+    assert_eq!(run["kind"], "calibration");
+    assert_eq!(run["state"], "aborted");
+
+    // An identification refused (the axis is not parked at home) is in the
+    // history too, as a run that never started.
+    let r = d.post_json("/api/v1/blade/identify", &json!({}));
+    assert_eq!(r.status(), 409, "{}", r.text().unwrap());
+    let runs = d.get_json("/api/v1/runs?kind=identification")["runs"].clone();
+    assert_eq!(runs[0]["state"], "aborted", "{runs}");
+    assert!(
+        runs[0]["message"]
+            .as_str()
+            .unwrap()
+            .starts_with("not started"),
+        "{runs}"
+    );
 }

@@ -308,6 +308,9 @@ fn bad_files_are_refused_and_cancel_stop_and_shutdown_end_a_sequence_safely() {
     );
     let id = r.json::<Value>().unwrap()["id"].as_u64().unwrap();
     wait_state(&d, id, "waiting_for_operator");
+    // A guided weight calibration open at the same time.
+    let r = d.post_json("/api/v1/calibration/sequence", &json!({}));
+    assert_eq!(r.status(), 201);
     d.signal("TERM");
     assert!(d.wait_exit(Duration::from_secs(15)).success());
     let db = rusqlite::Connection::open(dir.path().join("recoater.db")).unwrap();
