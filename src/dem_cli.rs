@@ -50,8 +50,9 @@ pub enum DemCmd {
 /// Powder and contact flags shared by both scenarios.
 #[derive(Debug, Clone, clap::Args)]
 pub struct PowderArgs {
-    /// Sieve range `MIN-MAX` in µm: `0-25` (fine, mean 14 µm), `15-45`
-    /// (medium, mean 34 µm) or `45-106` (coarse, mean 72 µm).
+    /// Sieve range `MIN-MAX` in µm: the thesis's `0-25` (fine, mean
+    /// 14 µm), `15-45` (medium, mean 34 µm), `45-106` (coarse, mean 72 µm),
+    /// or any other (mean: the middle of the range).
     #[arg(long, default_value = "15-45")]
     pub powder: String,
     /// Particle–particle and particle–wall surface energy over γ0 = 0.1 mJ/m².
@@ -126,16 +127,12 @@ pub struct ReposeArgs {
     pub common: PowderArgs,
 }
 
-/// Parses `--powder`: one of the thesis's three sieve ranges.
+/// Parses `--powder`: a sieve range, the thesis's three by name.
 ///
 /// # Errors
 /// Exit code 2 naming `--powder`.
 pub fn parse_powder(s: &str) -> Result<SizeSpec, Failure> {
-    SizeSpec::by_name(s).ok_or_else(|| {
-        bad(format!(
-            "--powder {s:?}: unknown powder; use 0-25 (fine), 15-45 (medium) or 45-106 (coarse)"
-        ))
-    })
+    SizeSpec::parse_sieve(s).map_err(|e| bad(format!("--powder {e}")))
 }
 
 fn check(flag: &str, v: f64, ok: bool, want: &str) -> Result<(), Failure> {

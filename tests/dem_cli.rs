@@ -96,7 +96,7 @@ fn bad_parameters_exit_2_naming_the_parameter_and_write_nothing() {
         (&["--layer-um", "10"], "--layer-um"),
         (&["--gap-um", "5"], "--gap-um"),
         (&["--velocity-mm-s", "0"], "--velocity-mm-s"),
-        (&["--powder", "10-20"], "--powder"),
+        (&["--powder", "45-15"], "--powder"),
         (&["--width-um", "-1"], "--width-um"),
     ];
     for (i, (extra, flag)) in cases.iter().enumerate() {

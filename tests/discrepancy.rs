@@ -60,6 +60,12 @@ fn accepted(r: &Value) -> Vec<String> {
 
 fn single(h: Hidden, noise: f64, multiple: f64, seed: u64) -> (Truth, Value) {
     let mut t = Truth::base(h.is_positioner(), noise);
+    // Load creep shows only while a load stays on: sessions with holds.
+    if let Truth::Force(f) = &mut t
+        && h == Hidden::LoadCreep
+    {
+        f.protocol = recoater::discrepancy::synth::ForceProtocol::Holds;
+    }
     t.hide(h, multiple * noise / unit_residual(h, true));
     let r = report(&t, seed);
     (t, r)
@@ -112,9 +118,9 @@ fn single_matrix(h: Hidden, noises: [f64; 2]) -> (usize, usize) {
 /// Coverage over all single effects: the truth inside the reported 95 %
 /// interval for at least 80 % of the parameters of this small matrix (the
 /// full matrix measures it properly).
-fn coverage(hidden: [Hidden; 3], noises: [f64; 2]) {
+fn coverage(hidden: &[Hidden], noises: [f64; 2]) {
     let (mut covered, mut params) = (0, 0);
-    for h in hidden {
+    for &h in hidden {
         let (c, n) = single_matrix(h, noises);
         covered += c;
         params += n;
@@ -125,7 +131,7 @@ fn coverage(hidden: [Hidden; 3], noises: [f64; 2]) {
 #[test]
 fn positioner_effects_alone_are_found() {
     coverage(
-        [Hidden::Hysteresis, Hidden::Creep, Hidden::SideAsymmetry],
+        &[Hidden::Hysteresis, Hidden::Creep, Hidden::SideAsymmetry],
         [0.05, 0.2],
     );
 }
@@ -133,7 +139,12 @@ fn positioner_effects_alone_are_found() {
 #[test]
 fn force_effects_alone_are_found() {
     coverage(
-        [Hidden::ZeroDrift, Hidden::Crosstalk, Hidden::LoadPosition],
+        &[
+            Hidden::ZeroDrift,
+            Hidden::Crosstalk,
+            Hidden::LoadPosition,
+            Hidden::LoadCreep,
+        ],
         [0.02, 0.1],
     );
 }
@@ -190,26 +201,16 @@ fn hysteresis_and_creep_without_holds_are_ambiguous() {
     }
 }
 
-/// Load creep (a reading that keeps rising while its load stays on) and
-/// zero drift. With holds and a zero check before every load, load creep
-/// hidden alone is named; in a creep test without zero checks (one
-/// unloaded reading, then one load held), zero drift and load creep look
-/// alike: `ambiguous` naming both and the zero checks that separate them,
-/// whichever is hidden — never a confident wrong answer.
+/// Zero drift and load creep (a reading that keeps rising while its load
+/// stays on; alone, with holds, it is in `force_effects_alone_are_found`).
+/// In a creep test without zero checks (one unloaded reading, then one
+/// load held), the two look alike: `ambiguous` naming both and the zero
+/// checks that separate them, whichever is hidden — never a confident
+/// wrong answer.
 #[test]
 fn zero_drift_and_load_creep() {
     use recoater::discrepancy::synth::ForceProtocol;
     let noise = 0.05;
-    let mut t = Truth::base(false, noise);
-    if let Truth::Force(f) = &mut t {
-        f.protocol = ForceProtocol::Holds;
-    }
-    t.hide(
-        Hidden::LoadCreep,
-        10.0 * noise / unit_residual(Hidden::LoadCreep, true),
-    );
-    let r = report(&t, 31);
-    assert_eq!(accepted(&r), ["load_creep"], "{r}");
     for (h, seed) in [(Hidden::ZeroDrift, 32), (Hidden::LoadCreep, 33)] {
         let mut t = Truth::base(false, noise);
         if let Truth::Force(f) = &mut t {

@@ -6,19 +6,33 @@
 //! `DISCREPANCY_SEEDS=10 cargo test --test discrepancy_matrix -- --ignored --nocapture`
 //! (default 10 seeds per case) prints the table of docs/discrepancy.md.
 
-use recoater::discrepancy::synth::{Hidden, Truth};
+use recoater::discrepancy::synth::{ForceProtocol, Hidden, Truth};
 use recoater::discrepancy::{Analysis, Verdict, analyse, load_dataset, problem};
 
 const POSITIONER_NOISE_UM: [f64; 2] = [0.05, 0.2];
 const FORCE_NOISE_UV: [f64; 2] = [0.02, 0.1];
-const SINGLE: [Hidden; 6] = [
+const SINGLE: [Hidden; 7] = [
     Hidden::Hysteresis,
     Hidden::Creep,
     Hidden::SideAsymmetry,
     Hidden::ZeroDrift,
     Hidden::Crosstalk,
     Hidden::LoadPosition,
+    Hidden::LoadCreep,
 ];
+
+/// The plant without effects, measured as `h` needs: force sessions with
+/// holds for load creep (it shows only while a load stays on), the steps
+/// protocol otherwise.
+fn base_for(h: Hidden, noise: f64) -> Truth {
+    let mut t = Truth::base(h.is_positioner(), noise);
+    if let Truth::Force(f) = &mut t
+        && h == Hidden::LoadCreep
+    {
+        f.protocol = ForceProtocol::Holds;
+    }
+    t
+}
 
 fn run(t: &Truth, seed: u64) -> Analysis {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -132,7 +146,7 @@ fn blind_matrix() {
             for (ni, noise) in noises.into_iter().enumerate() {
                 let mut tally = Tally::default();
                 for s in 0..seeds {
-                    let mut t = Truth::base(h.is_positioner(), noise);
+                    let mut t = base_for(h, noise);
                     let jitter = 0.9 + 0.2 * ((s * 7919 % 101) as f64 / 100.0);
                     t.hide(h, mult * jitter * noise / unit);
                     let (a, secs) = timed(&t, 1000 + 100 * ni as u64 + s);
@@ -148,8 +162,12 @@ fn blind_matrix() {
         }
     }
     all_single.row("**all single effects**");
-    for positioner in [true, false] {
-        let noises = if positioner {
+    for (label, h) in [
+        ("positioner", Hidden::Hysteresis),
+        ("force", Hidden::Crosstalk),
+        ("force with holds", Hidden::LoadCreep),
+    ] {
+        let noises = if h.is_positioner() {
             POSITIONER_NOISE_UM
         } else {
             FORCE_NOISE_UV
@@ -159,7 +177,7 @@ fn blind_matrix() {
         let mut slow: f64 = 0.0;
         for (ni, noise) in noises.into_iter().enumerate() {
             for s in 0..seeds * 3 {
-                let t = Truth::base(positioner, noise);
+                let t = base_for(h, noise);
                 let (a, secs) = timed(&t, 5000 + 1000 * ni as u64 + s);
                 slow = slow.max(secs);
                 n += 1;
@@ -169,8 +187,7 @@ fn blind_matrix() {
             }
         }
         println!(
-            "| negative control, {} | {n} | none {none}/{n} ({:.0} %) | {} | — | — | {slow:.2} |",
-            if positioner { "positioner" } else { "force" },
+            "| negative control, {label} | {n} | none {none}/{n} ({:.0} %) | {} | — | — | {slow:.2} |",
             100.0 * none as f64 / n as f64,
             n - none
         );
@@ -205,11 +222,52 @@ fn blind_matrix() {
             h.name()
         );
     }
+    // Confusable: zero drift or a creep-like load hidden, creep tests
+    // without zero checks. Large: 0.01 µV/s of drift or its equal in creep
+    // under the 0.49 N of the test's weight.
+    for h in [Hidden::ZeroDrift, Hidden::LoadCreep] {
+        let (mut amb, mut wrong, mut n) = (0, 0, 0);
+        for (ni, noise) in FORCE_NOISE_UV.into_iter().enumerate() {
+            for s in 0..seeds {
+                let mut t = Truth::base(false, noise);
+                if let Truth::Force(f) = &mut t {
+                    f.protocol = ForceProtocol::CreepTest;
+                }
+                let jitter = 0.9 + 0.2 * ((s * 7919 % 101) as f64 / 100.0);
+                let drift = 0.01 * jitter;
+                t.hide(
+                    h,
+                    if h == Hidden::ZeroDrift {
+                        drift
+                    } else {
+                        drift / 0.49
+                    },
+                );
+                let (a, _) = timed(&t, 8000 + 100 * ni as u64 + s);
+                n += 1;
+                if a.verdict == Verdict::Ambiguous
+                    && a.ambiguous_between.contains(&"zero_drift")
+                    && a.ambiguous_between.contains(&"load_creep")
+                {
+                    amb += 1;
+                }
+                if a.verdict == Verdict::Accepted && a.accepted.iter().any(|x| x.effect != h.name())
+                {
+                    wrong += 1;
+                }
+            }
+        }
+        println!(
+            "| {} hidden, creep tests without zero checks (expect ambiguous) | {n} | ambiguous {amb}/{n} | {wrong} | — | — | — |",
+            h.name()
+        );
+    }
     for pair in [
         [Hidden::Hysteresis, Hidden::SideAsymmetry],
         [Hidden::Creep, Hidden::SideAsymmetry],
         [Hidden::Crosstalk, Hidden::LoadPosition],
         [Hidden::ZeroDrift, Hidden::Crosstalk],
+        [Hidden::LoadCreep, Hidden::Crosstalk],
     ] {
         let positioner = pair[0].is_positioner();
         let noises = if positioner {
@@ -220,7 +278,7 @@ fn blind_matrix() {
         let mut tally = Tally::default();
         for (ni, noise) in noises.into_iter().enumerate() {
             for s in 0..seeds {
-                let mut t = Truth::base(positioner, noise);
+                let mut t = base_for(pair[0], noise);
                 for h in pair {
                     let unit = recoater::discrepancy::synth::unit_residual(h, true);
                     t.hide(h, 10.0 * noise / unit);

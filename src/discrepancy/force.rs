@@ -228,6 +228,7 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
         plot_labels: ("reading in the session", "combined signal, µV"),
         noise_sigma: None,
         physical_params: Vec::new(),
+        conditional: Vec::new(),
     };
     // A column that is zero everywhere (no shear loads, no holds) has no
     // parameter the data can determine: drop it with its parameter.

@@ -247,6 +247,21 @@ pub struct Confusion {
     pub measurement: &'static str,
 }
 
+/// A candidate's form once another effect is in the model: for effects
+/// that do not add (the DEM's response to cohesion and rolling resistance
+/// together is not the sum of each alone), the columns that take the model
+/// from `given` alone to both, fitted jointly.
+#[derive(Debug, Clone)]
+pub struct Conditional {
+    /// The effect already in the model.
+    pub given: &'static str,
+    /// The candidate, with the columns it has when `given` is in the model.
+    pub effect: Effect,
+    /// Physical parameters of the joint fit (effect, parameter, value,
+    /// standard error), reported for both effects when both are accepted.
+    pub physical: Vec<(&'static str, &'static str, f64, f64)>,
+}
+
 /// A kind's data as a linear problem.
 #[derive(Debug, Clone)]
 pub struct Problem {
@@ -285,6 +300,21 @@ pub struct Problem {
     /// Physical parameters reported for effects that enter the fit as a
     /// scaled response: (effect, parameter, value, standard error).
     pub physical_params: Vec<(&'static str, &'static str, f64, f64)>,
+    /// Candidates whose columns change once another effect is accepted.
+    pub conditional: Vec<Conditional>,
+}
+
+impl Problem {
+    /// Candidate `name` as it enters a model that already holds the
+    /// effects `present`.
+    fn candidate(&self, name: &str, present: &[&str]) -> &Effect {
+        self.conditional
+            .iter()
+            .find(|c| c.effect.name == name && present.contains(&c.given))
+            .map(|c| &c.effect)
+            .or_else(|| self.candidates.iter().find(|c| c.name == name))
+            .expect("a candidate of the problem")
+    }
 }
 
 /// A least-squares fit.
@@ -698,6 +728,7 @@ pub fn analyse(p: &Problem, seed: u64) -> Result<Analysis, String> {
             .candidates
             .iter()
             .filter(|c| !accepted_names.contains(&c.name))
+            .map(|c| p.candidate(c.name, &accepted_names))
             .filter_map(|c| {
                 let mut m = Model {
                     effects: model.effects.clone(),
@@ -733,7 +764,12 @@ pub fn analyse(p: &Problem, seed: u64) -> Result<Analysis, String> {
             );
             break;
         };
-        let best_effect = p.candidates.iter().find(|c| c.name == best.effect).unwrap();
+        let best_effect = p.candidate(best.effect, &accepted_names);
+        let with_best: Vec<&str> = accepted_names
+            .iter()
+            .copied()
+            .chain(std::iter::once(best.effect))
+            .collect();
         // Confusable pairs without the measurement that separates them.
         if let Some(c) = p.confusions.iter().find(|c| {
             !c.discriminated
@@ -759,11 +795,7 @@ pub fn analyse(p: &Problem, seed: u64) -> Result<Analysis, String> {
         if let Some(&second) = viable.get(1)
             && best.delta_bic - second.0.delta_bic < RUNNER_UP_MARGIN
         {
-            let other = p
-                .candidates
-                .iter()
-                .find(|c| c.name == second.0.effect)
-                .unwrap();
+            let other = p.candidate(second.0.effect, &with_best);
             let mut m = Model {
                 effects: model.effects.clone(),
             };
@@ -812,7 +844,7 @@ pub fn analyse(p: &Problem, seed: u64) -> Result<Analysis, String> {
         // its own.
         let mut pair = None;
         for s in viable.iter().skip(1) {
-            let other = p.candidates.iter().find(|c| c.name == s.0.effect).unwrap();
+            let other = p.candidate(s.0.effect, &with_best);
             let mut m2 = Model {
                 effects: m.effects.clone(),
             };
@@ -862,10 +894,15 @@ pub fn analyse(p: &Problem, seed: u64) -> Result<Analysis, String> {
         );
         break;
     }
+    // A joint fit's physical parameters replace each effect's alone.
+    let joint = p
+        .conditional
+        .iter()
+        .find(|c| accepted_names.contains(&c.given) && accepted_names.contains(&c.effect.name));
     for (k, a) in accepted.iter_mut().enumerate() {
         a.params = model.params_of(k + 1, &fit);
-        let physical: Vec<(&'static str, Estimate)> = p
-            .physical_params
+        let physical: Vec<(&'static str, Estimate)> = joint
+            .map_or(&p.physical_params, |c| &c.physical)
             .iter()
             .filter(|q| q.0 == a.effect)
             .map(|q| {

@@ -23,7 +23,7 @@ use std::sync::Mutex;
 use serde::{Deserialize, Serialize};
 use sim_hal::dem::{RecoatParams, ReposeParams, SizeSpec, run_recoat, run_repose};
 
-use super::{Confusion, Effect, Kind, ParamSpec, Problem, Run};
+use super::{Conditional, Confusion, Effect, Kind, ParamSpec, Problem, Run};
 use crate::positioner::files::{FileError, err, next_record, open_csv};
 
 /// The header of `observations.csv`, in order.
@@ -49,6 +49,17 @@ pub const GAMMA_GRID: [f64; 5] = [0.25, 0.5, 1.0, 2.0, 4.0];
 /// Rolling resistance coefficients the DEM is run at for
 /// `rolling_resistance`.
 pub const ROLLING_GRID: [f64; 5] = [0.025, 0.05, 0.1, 0.2, 0.4];
+/// Surface energies of the joint grid: the DEM run at both effects
+/// together, for data in which both are missing (the two responses do not
+/// add: either alone already steepens the heap).
+pub const JOINT_GAMMA: [f64; 3] = [0.5, 1.0, 2.0];
+/// Rolling resistances of the joint grid.
+pub const JOINT_ROLLING: [f64; 3] = [0.05, 0.1, 0.2];
+
+/// Version of the measures kept in the cache of DEM results, beyond the
+/// DEM's own [`sim_hal::powder_dem::MODEL_VERSION`]: 2 measures a heap
+/// whose peak stays at a platform edge on its one flank.
+const MEASURES_VERSION: u32 = 2;
 
 /// Size of the DEM runs behind a powder dataset (`"dem"` in dataset.json).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -164,13 +175,8 @@ fn read(file: &Path) -> Result<(Vec<Condition>, Vec<Obs>), FileError> {
             }
         };
         let powder = cell(1).to_string();
-        if SizeSpec::by_name(&powder).is_none() {
-            return Err(err(
-                file,
-                line,
-                "powder",
-                format!("{powder:?}: unknown sieve range; use 0-25, 15-45 or 45-106"),
-            ));
+        if let Err(e) = SizeSpec::parse_sieve(&powder) {
+            return Err(err(file, line, "powder", e));
         }
         let (layer, velocity) = (num(2)?, num(3)?);
         let cond = if repose {
@@ -260,7 +266,7 @@ fn read(file: &Path) -> Result<(Vec<Condition>, Vec<Obs>), FileError> {
 /// The DEM's measures of one condition at (γ/γ0, μ_r) with one seed:
 /// angle, packing, roughness, Fx, Fz (NaN where not applicable).
 fn simulate(c: &Condition, gamma: f64, mur: f64, seed: u64, budget: &DemBudget) -> [f64; 5] {
-    let powder = SizeSpec::by_name(&c.powder).expect("checked");
+    let powder = SizeSpec::parse_sieve(&c.powder).expect("checked");
     let scale = powder.fit().d_max_um / SizeSpec::MEDIUM.fit().d_max_um;
     let mut out = [f64::NAN; 5];
     if c.repose {
@@ -316,9 +322,16 @@ struct Cache {
 }
 
 impl Cache {
+    fn new(dir: Option<PathBuf>) -> Self {
+        Self {
+            dir,
+            mem: Mutex::new(BTreeMap::new()),
+        }
+    }
+
     fn key(c: &Condition, gamma: f64, mur: f64, seed: u64, b: &DemBudget) -> String {
         format!(
-            "powder-v{}-{}-{}-{}-{}-g{gamma}-r{mur}-s{seed}-x{}",
+            "powder-v{}.{MEASURES_VERSION}-{}-{}-{}-{}-g{gamma}-r{mur}-s{seed}-x{}",
             sim_hal::powder_dem::MODEL_VERSION,
             if c.repose { "repose" } else { "recoat" },
             c.powder,
@@ -420,7 +433,12 @@ fn profile(xs: &[f64], resp: &[Vec<f64>], y: &[f64], rows: &[usize]) -> Profile 
     let grid: Vec<f64> = (0..=n)
         .map(|k| lo * (hi / lo).powf(k as f64 / n as f64))
         .collect();
-    let vals: Vec<f64> = grid.iter().map(|&x| chi2(x)).collect();
+    // A grid value where the DEM gave no measure is never the best.
+    let vals: Vec<f64> = grid
+        .iter()
+        .map(|&x| chi2(x))
+        .map(|v| if v.is_nan() { f64::INFINITY } else { v })
+        .collect();
     let (kbest, &best) = vals
         .iter()
         .enumerate()
@@ -444,6 +462,77 @@ fn profile(xs: &[f64], resp: &[Vec<f64>], y: &[f64], rows: &[usize]) -> Profile 
     }
 }
 
+/// Bilinear interpolation of a joint-grid table (γ major, μ_r minor) in
+/// (ln γ, ln μ_r), clamped to the grid.
+fn interp2(table: &[f64], gamma: f64, rolling: f64) -> f64 {
+    let locate = |xs: &[f64], x: f64| {
+        let k = xs.partition_point(|&v| v < x).clamp(1, xs.len() - 1);
+        let w = ((x.ln() - xs[k - 1].ln()) / (xs[k].ln() - xs[k - 1].ln())).clamp(0.0, 1.0);
+        (k, w)
+    };
+    let (a, wa) = locate(&JOINT_GAMMA, gamma);
+    let (b, wb) = locate(&JOINT_ROLLING, rolling);
+    let at = |i: usize, j: usize| table[i * JOINT_ROLLING.len() + j];
+    (1.0 - wa) * ((1.0 - wb) * at(a - 1, b - 1) + wb * at(a - 1, b))
+        + wa * ((1.0 - wb) * at(a, b - 1) + wb * at(a, b))
+}
+
+/// Both candidates fitted together over the joint grid.
+#[derive(Debug, Clone, Copy)]
+struct JointProfile {
+    gamma: f64,
+    rolling: f64,
+    /// Half widths of the Δχ² = 1 region along each axis.
+    stderr: (f64, f64),
+    at_edge: bool,
+}
+
+/// Fits `y ≈ joint response(γ, μ_r)` on `rows` over a fine geometric grid
+/// inside the joint grid's box, as [`profile`] does for one parameter.
+fn joint_profile(resp: &[Vec<f64>], y: &[f64], rows: &[usize]) -> JointProfile {
+    let n = 60;
+    let axis = |xs: &[f64]| -> Vec<f64> {
+        let (lo, hi) = (xs[0], xs[xs.len() - 1]);
+        (0..=n)
+            .map(|k| lo * (hi / lo).powf(k as f64 / n as f64))
+            .collect()
+    };
+    let (gs, rs) = (axis(&JOINT_GAMMA), axis(&JOINT_ROLLING));
+    let mut cells = Vec::with_capacity(gs.len() * rs.len());
+    for (a, &g) in gs.iter().enumerate() {
+        for (b, &r) in rs.iter().enumerate() {
+            let chi2: f64 = rows
+                .iter()
+                .map(|&i| (y[i] - interp2(&resp[i], g, r)).powi(2))
+                .sum();
+            cells.push((a, b, if chi2.is_nan() { f64::INFINITY } else { chi2 }));
+        }
+    }
+    let &(ab, bb, best) = cells
+        .iter()
+        .min_by(|x, y| x.2.total_cmp(&y.2))
+        .expect("grid");
+    let inside = cells.iter().filter(|c| c.2 <= best + 1.0);
+    let (mut a0, mut a1, mut b0, mut b1) = (ab, ab, bb, bb);
+    for c in inside {
+        a0 = a0.min(c.0);
+        a1 = a1.max(c.0);
+        b0 = b0.min(c.1);
+        b1 = b1.max(c.1);
+    }
+    let dof = rows.len().saturating_sub(2).max(1) as f64;
+    let widen = (best / dof).max(1.0).sqrt();
+    JointProfile {
+        gamma: gs[ab],
+        rolling: rs[bb],
+        stderr: (
+            (0.5 * (gs[a1] - gs[a0]) * widen).max(1e-6 * gs[ab]),
+            (0.5 * (rs[b1] - rs[b0]) * widen).max(1e-6 * rs[bb]),
+        ),
+        at_edge: ab == 0 || ab == n || bb == 0 || bb == n,
+    }
+}
+
 /// Builds the powder problem: runs (or reads from the cache) the DEM for
 /// every condition at the base and on both candidates' grids, and fits each
 /// candidate's profile on the training conditions.
@@ -453,10 +542,7 @@ fn profile(xs: &[f64], resp: &[Vec<f64>], y: &[f64], rows: &[usize]) -> Profile 
 pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
     let file = &runs[0].path;
     let (conds, obs) = read(file)?;
-    let cache = Cache {
-        dir: std::env::var_os("RECOATER_DEM_CACHE").map(PathBuf::from),
-        mem: Mutex::new(BTreeMap::new()),
-    };
+    let cache = Cache::new(std::env::var_os("RECOATER_DEM_CACHE").map(PathBuf::from));
     let seeds: Vec<u64> = (1..=budget.seeds.max(1)).collect();
     let mut jobs = Vec::new();
     for c in 0..conds.len() {
@@ -468,32 +554,20 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
             for &r in &ROLLING_GRID {
                 jobs.push((c, 0.0, r, s));
             }
+            for &g in &JOINT_GAMMA {
+                for &r in &JOINT_ROLLING {
+                    jobs.push((c, g, r, s));
+                }
+            }
         }
     }
     run_all(&jobs, &conds, budget, &cache);
-    let mean = |c: usize, g: f64, r: f64, m: Metric| -> (f64, f64) {
-        let v: Vec<f64> = seeds
-            .iter()
-            .map(|&s| {
-                cache
-                    .get(&Cache::key(&conds[c], g, r, s, budget))
-                    .expect("run")[m.index()]
-            })
-            .collect();
-        let n = v.len() as f64;
-        let mu = v.iter().sum::<f64>() / n;
-        let var = if v.len() > 1 {
-            v.iter().map(|x| (x - mu).powi(2)).sum::<f64>() / (n - 1.0)
-        } else {
-            0.0
-        };
-        // A measured heap is one realisation, the model a mean of n: their
-        // difference varies by var (1 + 1/n).
-        (mu, var * (1.0 + 1.0 / n))
-    };
-    // Measurement noise per metric: pooled over replicated conditions, the
-    // defaults otherwise.
+    // Noise per metric: pooled over replicated conditions, the defaults
+    // otherwise. Replicates are separate tests (a new heap, a new layer), so
+    // their scatter holds the realisation's spread as well as the
+    // instrument's.
     let mut noise = DEFAULT_NOISE;
+    let mut replicated = [false; 5];
     for m in Metric::ALL {
         let (mut ss, mut dof) = (0.0, 0usize);
         for c in 0..conds.len() {
@@ -510,40 +584,75 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
         }
         if dof >= 2 {
             noise[m.index()] = (ss / dof as f64).sqrt().max(1e-9);
+            replicated[m.index()] = true;
         }
     }
+    let mean = |c: usize, g: f64, r: f64, m: Metric| -> (f64, f64) {
+        let v: Vec<f64> = seeds
+            .iter()
+            .map(|&s| {
+                cache
+                    .get(&Cache::key(&conds[c], g, r, s, budget))
+                    .expect("run")[m.index()]
+            })
+            .collect();
+        let n = v.len() as f64;
+        let mu = v.iter().sum::<f64>() / n;
+        let var = if v.len() > 1 {
+            v.iter().map(|x| (x - mu).powi(2)).sum::<f64>() / (n - 1.0)
+        } else {
+            0.0
+        };
+        // The model is a mean of n realisations (variance var / n). A
+        // measurement without replicates is one realisation whose spread
+        // the default noise does not hold: var (1 + 1/n) then.
+        let factor = if replicated[m.index()] {
+            1.0 / n
+        } else {
+            1.0 + 1.0 / n
+        };
+        (mu, var * factor)
+    };
     let gammas: Vec<f64> = std::iter::once(0.0).chain(GAMMA_GRID).collect();
     let rollings: Vec<f64> = std::iter::once(0.0).chain(ROLLING_GRID).collect();
-    let mut y = Vec::new();
-    let mut sigma = Vec::new();
-    let mut resp_g: Vec<Vec<f64>> = Vec::new();
-    let mut resp_r: Vec<Vec<f64>> = Vec::new();
-    let mut run_of = Vec::new();
-    let mut region_of = Vec::new();
-    let mut plot_x = Vec::new();
-    for o in &obs {
-        let (base, base_var) = mean(o.cond, 0.0, 0.0, o.metric);
-        // The DEM's realisation spread at the base, and the measurement's.
-        let s = (noise[o.metric.index()].powi(2) + base_var).sqrt();
-        y.push((o.value - base) / s);
-        sigma.push(s);
-        resp_g.push(
-            gammas
-                .iter()
-                .map(|&g| (mean(o.cond, g, 0.0, o.metric).0 - base) / s)
-                .collect(),
-        );
-        resp_r.push(
-            rollings
-                .iter()
-                .map(|&r| (mean(o.cond, 0.0, r, o.metric).0 - base) / s)
-                .collect(),
-        );
-        run_of.push(o.cond);
-        region_of.push(format!("{}: {}", conds[o.cond].label(), o.metric.column()));
-        plot_x.push(o.cond as f64 + 1.0);
+    // Every observation's DEM predictions (mean, variance of measured −
+    // mean) at the base, along both grids and on the joint grid.
+    struct Raw {
+        value: f64,
+        base: (f64, f64),
+        g: Vec<(f64, f64)>,
+        r: Vec<(f64, f64)>,
+        j: Vec<(f64, f64)>,
+        noise: f64,
     }
-    if y.iter().any(|v| !v.is_finite()) {
+    let raw: Vec<Raw> = obs
+        .iter()
+        .map(|o| Raw {
+            value: o.value,
+            base: mean(o.cond, 0.0, 0.0, o.metric),
+            g: gammas
+                .iter()
+                .map(|&g| mean(o.cond, g, 0.0, o.metric))
+                .collect(),
+            r: rollings
+                .iter()
+                .map(|&r| mean(o.cond, 0.0, r, o.metric))
+                .collect(),
+            j: JOINT_GAMMA
+                .iter()
+                .flat_map(|&g| JOINT_ROLLING.iter().map(move |&r| (g, r)))
+                .map(|(g, r)| mean(o.cond, g, r, o.metric))
+                .collect(),
+            noise: noise[o.metric.index()],
+        })
+        .collect();
+    let run_of: Vec<usize> = obs.iter().map(|o| o.cond).collect();
+    let region_of: Vec<String> = obs
+        .iter()
+        .map(|o| format!("{}: {}", conds[o.cond].label(), o.metric.column()))
+        .collect();
+    let plot_x: Vec<f64> = obs.iter().map(|o| o.cond as f64 + 1.0).collect();
+    if raw.iter().any(|r| !(r.value - r.base.0).is_finite()) {
         return Err(err(
             file,
             0,
@@ -551,12 +660,56 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
             "the DEM gave no value for a measured condition (a run failed its parameter checks)",
         ));
     }
+    // Residuals and responses in units of each observation's noise `s`.
+    let scaled = |sig: &[f64]| {
+        let unit = |i: usize, t: &[(f64, f64)]| -> Vec<f64> {
+            t.iter().map(|m| (m.0 - raw[i].base.0) / sig[i]).collect()
+        };
+        let y: Vec<f64> = (0..raw.len())
+            .map(|i| (raw[i].value - raw[i].base.0) / sig[i])
+            .collect();
+        let g: Vec<Vec<f64>> = (0..raw.len()).map(|i| unit(i, &raw[i].g)).collect();
+        let r: Vec<Vec<f64>> = (0..raw.len()).map(|i| unit(i, &raw[i].r)).collect();
+        let j: Vec<Vec<f64>> = (0..raw.len()).map(|i| unit(i, &raw[i].j)).collect();
+        (y, g, r, j)
+    };
     let held = super::heldout_runs(conds.len());
-    let train: Vec<usize> = (0..y.len())
+    let train: Vec<usize> = (0..raw.len())
         .filter(|&i| !held.contains(&run_of[i]))
         .collect();
+    // First pass: the measurement's noise and the DEM's realisation spread
+    // at the base.
+    let sigma0: Vec<f64> = raw
+        .iter()
+        .map(|r| (r.noise.powi(2) + r.base.1).sqrt())
+        .collect();
+    let (y, resp_g, resp_r, resp_j) = scaled(&sigma0);
+    let (pc, pr, pj) = (
+        profile(&gammas, &resp_g, &y, &train),
+        profile(&rollings, &resp_r, &y, &train),
+        joint_profile(&resp_j, &y, &train),
+    );
+    // Second pass: a cohesive or rolling heap scatters more from seed to
+    // seed than a free-flowing one, so the spread is the largest of the
+    // base's and of each candidate's at its fitted value; every model is
+    // then judged against the same noise.
+    let sigma: Vec<f64> = raw
+        .iter()
+        .map(|r| {
+            let var = |t: &[(f64, f64)]| t.iter().map(|m| m.1).collect::<Vec<f64>>();
+            let spread = r
+                .base
+                .1
+                .max(interp(&gammas, &var(&r.g), pc.value))
+                .max(interp(&rollings, &var(&r.r), pr.value))
+                .max(interp2(&var(&r.j), pj.gamma, pj.rolling));
+            (r.noise.powi(2) + if spread.is_finite() { spread } else { r.base.1 }).sqrt()
+        })
+        .collect();
+    let (y, resp_g, resp_r, resp_j) = scaled(&sigma);
     let pc = profile(&gammas, &resp_g, &y, &train);
     let pr = profile(&rollings, &resp_r, &y, &train);
+    let pj = joint_profile(&resp_j, &y, &train);
     let col = |xs: &[f64], resp: &[Vec<f64>], x: f64| -> Vec<f64> {
         resp.iter().map(|r| interp(xs, r, x)).collect()
     };
@@ -571,7 +724,42 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
         name,
         range: if pr.at_edge { (1.0, 0.0) } else { (0.3, 3.0) },
     };
-    let p = Problem {
+    // A response with a gap (a DEM run without a measure) is refused the
+    // same way, its gap set to 0 so that the fit stays finite.
+    let refuse_gaps = |e: &mut Effect| {
+        for c in &mut e.columns {
+            if c.iter().any(|v| !v.is_finite()) {
+                c.iter_mut()
+                    .filter(|v| !v.is_finite())
+                    .for_each(|v| *v = 0.0);
+                for ps in &mut e.params {
+                    ps.range = (1.0, 0.0);
+                }
+            }
+        }
+    };
+    let cohesion_col = col(&gammas, &resp_g, pc.value);
+    let rolling_col = col(&rollings, &resp_r, pr.value);
+    let joint_col: Vec<f64> = resp_j
+        .iter()
+        .map(|t| interp2(t, pj.gamma, pj.rolling))
+        .collect();
+    let minus =
+        |a: &[f64], b: &[f64]| -> Vec<f64> { a.iter().zip(b).map(|(x, y)| x - y).collect() };
+    let joint_scale = ParamSpec {
+        name: "response_scale",
+        range: if pj.at_edge { (1.0, 0.0) } else { (0.3, 3.0) },
+    };
+    let joint_physical = vec![
+        ("cohesion", "surface_energy_ratio", pj.gamma, pj.stderr.0),
+        (
+            "rolling_resistance",
+            "rolling_friction",
+            pj.rolling,
+            pj.stderr.1,
+        ),
+    ];
+    let mut p = Problem {
         kind: Kind::Powder,
         metric: "rms_sigma",
         unit: "σ",
@@ -591,13 +779,13 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
                 name: "cohesion",
                 signature: "a gap that grows as the particles shrink (cohesion over weight ∝ 1/d²)",
                 params: vec![scale("response_scale", &pc)],
-                columns: vec![col(&gammas, &resp_g, pc.value)],
+                columns: vec![cohesion_col.clone()],
             },
             Effect {
                 name: "rolling_resistance",
                 signature: "a gap of about the same size for every particle size",
                 params: vec![scale("response_scale", &pr)],
-                columns: vec![col(&rollings, &resp_r, pr.value)],
+                columns: vec![rolling_col.clone()],
             },
         ],
         confusions: vec![Confusion {
@@ -621,7 +809,35 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
                 pr.stderr,
             ),
         ],
+        // With one effect in the model, the other's column takes the
+        // prediction to the DEM at both, fitted jointly.
+        conditional: vec![
+            Conditional {
+                given: "cohesion",
+                effect: Effect {
+                    name: "rolling_resistance",
+                    signature: "with cohesion: the rest of the gap, from the DEM at both",
+                    params: vec![joint_scale.clone()],
+                    columns: vec![minus(&joint_col, &cohesion_col)],
+                },
+                physical: joint_physical.clone(),
+            },
+            Conditional {
+                given: "rolling_resistance",
+                effect: Effect {
+                    name: "cohesion",
+                    signature: "with rolling resistance: the rest of the gap, from the DEM at both",
+                    params: vec![joint_scale],
+                    columns: vec![minus(&joint_col, &rolling_col)],
+                },
+                physical: joint_physical,
+            },
+        ],
     };
+    p.candidates.iter_mut().for_each(refuse_gaps);
+    p.conditional
+        .iter_mut()
+        .for_each(|c| refuse_gaps(&mut c.effect));
     Ok(p)
 }
 
@@ -639,38 +855,64 @@ pub struct PowderTruth {
     pub replicates: usize,
     /// Measurement noise of an angle, degrees.
     pub noise_deg: f64,
+    /// Which DEM realisation of the truth plays the machine (its seeds are
+    /// apart from the workflow's; the measurement noise has its own seed).
+    pub realisation: u64,
     /// DEM size.
     pub budget: DemBudget,
 }
 
-/// Writes `dir/observations.csv` and `dir/dataset.json`: each powder's angle
-/// of repose from the DEM at the truth (seeds the workflow does not use),
-/// `replicates` times with Gaussian measurement noise.
+/// Writes `dir/observations.csv` and `dir/dataset.json`: `replicates`
+/// repose tests of each powder, each a heap of its own from the DEM at the
+/// truth (realisation set `t.realisation`, seeds the workflow does not
+/// use), with Gaussian measurement noise drawn from `seed`. DEM runs are kept in `cache` (a directory, as
+/// `RECOATER_DEM_CACHE`) when given, so datasets that differ only in their
+/// noise share them.
 ///
 /// # Errors
 /// I/O errors.
-pub fn synthesize(dir: &Path, t: &PowderTruth, seed: u64) -> std::io::Result<()> {
+pub fn synthesize(
+    dir: &Path,
+    t: &PowderTruth,
+    seed: u64,
+    cache: Option<&Path>,
+) -> std::io::Result<()> {
     use rand::SeedableRng;
     use rand_distr::{Distribution, Normal};
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let noise = Normal::new(0.0, t.noise_deg.max(0.0)).expect("finite noise");
-    let mut text = HEADER.join(",") + "\n";
-    for (k, powder) in t.powders.iter().enumerate() {
-        let c = Condition {
+    let conds: Vec<Condition> = t
+        .powders
+        .iter()
+        .map(|p| Condition {
             repose: true,
-            powder: (*powder).into(),
+            powder: (*p).into(),
             layer_um: 0.0,
             velocity_mm_s: 0.0,
-        };
-        // The "machine": one DEM run at the truth with a seed of its own.
-        let angle = simulate(
-            &c,
-            t.gamma,
-            t.rolling,
-            1000 + 97 * seed + k as u64,
-            &t.budget,
-        )[0];
-        for _ in 0..t.replicates {
+        })
+        .collect();
+    // The "machine": every repose test a new heap, one DEM run per powder
+    // and replicate at the truth, with seeds of its own.
+    let machine_seed =
+        |k: usize, rep: usize| 1000 + 97 * t.realisation + k as u64 + 100_000 * rep as u64;
+    let cache = Cache::new(cache.map(Path::to_path_buf));
+    let jobs: Vec<(usize, f64, f64, u64)> = (0..conds.len())
+        .flat_map(|k| (0..t.replicates).map(move |rep| (k, rep)))
+        .map(|(k, rep)| (k, t.gamma, t.rolling, machine_seed(k, rep)))
+        .collect();
+    run_all(&jobs, &conds, &t.budget, &cache);
+    let mut text = HEADER.join(",") + "\n";
+    for (k, (c, powder)) in conds.iter().zip(&t.powders).enumerate() {
+        for rep in 0..t.replicates {
+            let angle = cache
+                .get(&Cache::key(
+                    c,
+                    t.gamma,
+                    t.rolling,
+                    machine_seed(k, rep),
+                    &t.budget,
+                ))
+                .expect("run")[0];
             let a = angle + noise.sample(&mut rng);
             text.push_str(&format!("repose,{powder},,,{a:.2},,,,\n"));
         }

@@ -162,7 +162,9 @@ pub fn height_map(
 /// Angle of a heap from its surface profile, degrees: a least-squares
 /// line through each flank, from `edge_m` inside the platform edges up to
 /// 85 % of the peak height, averaged over both flanks. `profile` holds
-/// (x, height) pairs sorted by x. Returns (mean, left, right).
+/// (x, height) pairs sorted by x. Returns (mean, left, right). A flank too
+/// short to fit (a cohesive heap whose peak stays at a platform edge) is
+/// NaN, and the mean is then the other flank's.
 pub fn heap_angle_deg(
     profile: &[(f64, f64)],
     x_min: f64,
@@ -196,7 +198,13 @@ pub fn heap_angle_deg(
     };
     let left = fit(&inside[..=ipk]);
     let right = fit(&inside[ipk..]);
-    (0.5 * (left + right), left, right)
+    let mean = match (left.is_finite(), right.is_finite()) {
+        (true, true) => 0.5 * (left + right),
+        (true, false) => left,
+        (false, true) => right,
+        (false, false) => f64::NAN,
+    };
+    (mean, left, right)
 }
 
 #[cfg(test)]
@@ -232,5 +240,22 @@ mod tests {
             .collect();
         let (m, l, r) = heap_angle_deg(&prof, -1.0, 1.0, 0.05);
         assert!((m - 40.0).abs() < 0.5 && (l - r).abs() < 0.5, "{m} {l} {r}");
+    }
+
+    #[test]
+    fn heap_against_an_edge_is_measured_on_its_one_flank() {
+        // A ramp rising at 50° to its peak at the right edge: no right
+        // flank, the angle is the left one's (analytic 50°, ±0.5°).
+        let prof: Vec<(f64, f64)> = (0..101)
+            .map(|k| {
+                let x = -1.0 + 0.02 * k as f64;
+                (x, (x + 1.0) * 50f64.to_radians().tan())
+            })
+            .collect();
+        let (m, l, r) = heap_angle_deg(&prof, -1.0, 1.0, 0.05);
+        assert!(
+            r.is_nan() && (m - 50.0).abs() < 0.5 && m == l,
+            "{m} {l} {r}"
+        );
     }
 }

@@ -74,6 +74,34 @@ impl SizeSpec {
         }
     }
 
+    /// A sieve range by name: one of the thesis's three (with its measured
+    /// mean, see [`SizeSpec::by_name`]) or any other `MIN-MAX` in µm, whose
+    /// mean is then taken as the middle of the range.
+    ///
+    /// # Errors
+    /// What is wrong with the name.
+    pub fn parse_sieve(name: &str) -> Result<Self, String> {
+        if let Some(s) = Self::by_name(name) {
+            return Ok(s);
+        }
+        let bad = || {
+            format!(
+                "{name:?}: not a sieve range; use MIN-MAX in µm (0 ≤ MIN < MAX ≤ 500), e.g. 0-25, 15-45, 45-106, or fine, medium, coarse"
+            )
+        };
+        let (a, b) = name.trim().split_once('-').ok_or_else(bad)?;
+        let min: f64 = a.trim().parse().map_err(|_| bad())?;
+        let max: f64 = b.trim().parse().map_err(|_| bad())?;
+        if !(min.is_finite() && max.is_finite() && min >= 0.0 && min < max && max <= 500.0) {
+            return Err(bad());
+        }
+        Ok(Self::Sieve {
+            min_um: min,
+            max_um: max,
+            mean_um: 0.5 * (min + max),
+        })
+    }
+
     /// Checks the numbers.
     ///
     /// # Errors
@@ -253,5 +281,26 @@ mod tests {
         .fit();
         assert!((l.d50_um() - 30.0).abs() < 1e-9);
         assert!(((l.mu_ln_um + Z90 * l.sigma).exp() - 45.0).abs() < 0.5);
+    }
+
+    #[test]
+    fn sieve_ranges_parse_by_name_or_limits() {
+        assert_eq!(SizeSpec::parse_sieve("15-45"), Ok(SizeSpec::MEDIUM));
+        assert_eq!(SizeSpec::parse_sieve("coarse"), Ok(SizeSpec::COARSE));
+        assert_eq!(
+            SizeSpec::parse_sieve(" 20-63 "),
+            Ok(SizeSpec::Sieve {
+                min_um: 20.0,
+                max_um: 63.0,
+                mean_um: 41.5
+            })
+        );
+        for bad in ["45-15", "abc", "0-600", "20", "-5-10", "nan-3"] {
+            let e = SizeSpec::parse_sieve(bad).unwrap_err();
+            assert!(
+                e.contains(bad.trim()) && e.contains("MIN-MAX"),
+                "{bad}: {e}"
+            );
+        }
     }
 }
