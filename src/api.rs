@@ -33,6 +33,8 @@ pub struct AppState {
     pub config: Arc<Config>,
     /// Highest level blade height the positioner reaches, µm.
     pub max_level_um: f64,
+    /// The positioner model in use (fixed for the daemon's life).
+    pub positioner: Arc<crate::positioner::PositionerModel>,
 }
 
 /// An API error: a status and a message for a person.
@@ -149,6 +151,7 @@ fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .routes(routes!(stop))
         .routes(routes!(clear_alarm))
         .routes(routes!(get_blade, put_blade))
+        .routes(routes!(blade_model))
         .routes(routes!(home))
         .routes(routes!(identify))
         .routes(routes!(
@@ -159,6 +162,7 @@ fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .routes(routes!(calibration::confirm))
         .routes(routes!(calibration::sim_place, calibration::sim_clear))
         .routes(routes!(discrepancy))
+        .routes(routes!(discrepancy_file))
         .routes(routes!(openapi_json))
 }
 
@@ -231,6 +235,47 @@ async fn discrepancy(
     })
 }
 
+#[utoipa::path(get, path = "/api/v1/discrepancy/{id}/{file}", tag = "runs", summary = "A file of a discrepancy report",
+    params(("id" = String, Path, description = "The report's `id`"), ("file" = String, Path, description = "`report.json`, `report.md` or `fit.svg`")),
+    responses((status = 200, description = "The file", body = String), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn discrepancy_file(
+    State(s): State<AppState>,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let content_type = match file.as_str() {
+        "report.json" => "application/json",
+        "report.md" => "text/markdown; charset=utf-8",
+        "fit.svg" => "image/svg+xml",
+        _ => {
+            return Err(ApiError::not_found(format_args!(
+                "report file {file:?} (report.json, report.md or fit.svg)"
+            )));
+        }
+    };
+    if id.is_empty() || !id.bytes().all(|b| b.is_ascii_digit() || b == b'-') {
+        return Err(ApiError::not_found(format_args!(
+            "discrepancy report {id:?}"
+        )));
+    }
+    let path = s
+        .runs
+        .data_dir()
+        .join("discrepancy")
+        .join(&id)
+        .join("report")
+        .join(&file);
+    match tokio::fs::read(&path).await {
+        Ok(bytes) => Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(
+            format_args!("discrepancy report {id:?}"),
+        )),
+        Err(e) => Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("cannot read {}: {e}", path.display()),
+        )),
+    }
+}
+
 /// The OpenAPI 3 document of this API.
 pub fn openapi() -> utoipa::openapi::OpenApi {
     routes().split_for_parts().1
@@ -242,10 +287,14 @@ async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
     Json(openapi())
 }
 
-/// The whole API.
+/// The whole API, and the dashboard at `/`.
 pub fn app(state: AppState) -> Router {
     let (router, _) = routes().split_for_parts();
     router
+        .merge(crate::dashboard::routes(crate::dashboard::PageConfig {
+            auth: state.config.auth.enabled(),
+            simulated: state.sim.is_some(),
+        }))
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .layer(axum::middleware::from_fn_with_state(
             Arc::new(state.config.auth.clone()),
@@ -573,6 +622,43 @@ impl From<BladeError> for ApiError {
     responses((status = 200, description = "Commanded height and tilt, predicted left/right, model, reach, volts", body = serde_json::Value)))]
 async fn get_blade(State(s): State<AppState>) -> Json<BladeReport> {
     Json(s.device.status().blade)
+}
+
+/// Points of a major loop per volt step.
+const LOOP_STEPS: usize = 50;
+
+/// The major loop of one side: heights on 0 → 10 V from the wiped state,
+/// then back to 0 V.
+fn major_loop(side: &crate::positioner::model::PreisachSide) -> serde_json::Value {
+    use crate::positioner::model::FULL_SCALE_V;
+    let mut m = side.clone();
+    m.wipe();
+    let v = |k: usize| FULL_SCALE_V * k as f64 / LOOP_STEPS as f64;
+    let up: Vec<[f64; 2]> = (0..=LOOP_STEPS).map(|k| [v(k), m.apply(v(k))]).collect();
+    let down: Vec<[f64; 2]> = (0..=LOOP_STEPS)
+        .rev()
+        .map(|k| [v(k), m.apply(v(k))])
+        .collect();
+    json!({
+        "linear_um_per_v": side.linear_um_per_v,
+        "stroke_um": side.stroke_um(),
+        "up": up,
+        "down": down,
+    })
+}
+
+#[utoipa::path(get, path = "/api/v1/blade/model", tag = "machine", summary = "The positioner model in use and its major loops",
+    responses((status = 200, description = "`{id, max_level_um, left, right, fit_left, fit_right}`; each side `{linear_um_per_v, stroke_um, up, down}` with `[volts, µm]` points of its major loop", body = serde_json::Value)))]
+async fn blade_model(State(s): State<AppState>) -> Json<serde_json::Value> {
+    let m = &s.positioner;
+    Json(json!({
+        "id": m.id,
+        "max_level_um": m.max_level_um(),
+        "left": major_loop(&m.left),
+        "right": major_loop(&m.right),
+        "fit_left": m.fit_left,
+        "fit_right": m.fit_right,
+    }))
 }
 
 #[utoipa::path(put, path = "/api/v1/blade", tag = "machine", summary = "Move the blade through the positioner",

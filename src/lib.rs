@@ -9,6 +9,7 @@ pub mod blade;
 pub mod calseq;
 pub mod config;
 pub mod ctl;
+pub mod dashboard;
 pub mod dem_cli;
 pub mod device;
 pub mod discrepancy;
@@ -151,6 +152,7 @@ pub async fn serve(
     let blade =
         blade::Blade::load(&config, &config.daemon.data_dir).map_err(ServeError::Backend)?;
     let max_level_um = blade.model().max_level_um();
+    let positioner = Arc::new(blade.model().clone());
     if config.recoat.blade_height_um > max_level_um {
         return Err(ServeError::Backend(format!(
             "config key `recoat.blade_height_um` = {}: must be in 0..={max_level_um:.1} µm (the positioner model's reach)",
@@ -215,6 +217,7 @@ pub async fn serve(
         runs,
         config,
         max_level_um,
+        positioner,
     };
     let (http_stop, http_stopped) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(

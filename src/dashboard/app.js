@@ -1,0 +1,670 @@
+// recoater dashboard. Plain JavaScript, no libraries: everything the page
+// needs is served by the daemon. It uses the REST API under /api/v1 and the
+// live stream (WebSocket) like any other client.
+"use strict";
+
+const API = "/api/v1";
+const TOKEN_KEY = "recoater.token";
+const LIVE_WINDOW_S = 10; // seconds of live samples on the chart
+
+const $ = (sel) => document.querySelector(sel);
+const $$ = (sel) => Array.from(document.querySelectorAll(sel));
+
+// ---------------------------------------------------------------- messages
+
+function showMessage(text, kind = "error") {
+  const box = document.createElement("div");
+  box.className = `message ${kind}`;
+  const span = document.createElement("span");
+  span.textContent = text;
+  const close = document.createElement("button");
+  close.type = "button";
+  close.textContent = "×";
+  close.title = "Dismiss";
+  close.addEventListener("click", () => box.remove());
+  box.append(span, close);
+  $("#messages").append(box);
+  if (kind !== "error") setTimeout(() => box.remove(), 6000);
+}
+
+const showError = (e) => showMessage(e instanceof Error ? e.message : String(e));
+
+// ---------------------------------------------------------------- API
+
+const token = {
+  get: () => sessionStorage.getItem(TOKEN_KEY) || "",
+  set: (t) => sessionStorage.setItem(TOKEN_KEY, t.trim()),
+};
+
+class ApiError extends Error {
+  constructor(status, message) {
+    super(message);
+    this.status = status;
+  }
+}
+
+let askingToken = null;
+
+function askToken() {
+  if (!askingToken) {
+    askingToken = new Promise((resolve) => {
+      const dlg = $("#token-dialog");
+      const done = (ok) => {
+        dlg.close();
+        askingToken = null;
+        resolve(ok);
+      };
+      $("#token-form").onsubmit = (ev) => {
+        ev.preventDefault();
+        token.set($("#token-input").value);
+        $("#token-input").value = "";
+        done(true);
+        if (stream) connectStream();
+      };
+      $("#token-cancel").onclick = () => done(false);
+      dlg.showModal();
+    });
+  }
+  return askingToken;
+}
+
+/** Calls the API; resolves to parsed JSON (or text), throws ApiError with the daemon's message. */
+async function api(method, path, body, { raw = false } = {}) {
+  for (let attempt = 0; attempt < 2; attempt++) {
+    const headers = {};
+    if (token.get()) headers.Authorization = `Bearer ${token.get()}`;
+    if (body !== undefined) headers["Content-Type"] = "application/json";
+    let res;
+    try {
+      res = await fetch(API + path, {
+        method,
+        headers,
+        body: body === undefined ? undefined : JSON.stringify(body),
+      });
+    } catch (e) {
+      throw new ApiError(0, `${method} ${path}: the daemon did not answer (${e.message})`);
+    }
+    if (res.status === 401 && attempt === 0) {
+      if (await askToken()) continue;
+    }
+    if (!res.ok) {
+      let msg = `${res.status} ${res.statusText}`;
+      try {
+        const j = await res.json();
+        if (j.error) msg = j.error + (j.field ? ` (field ${j.field})` : "");
+      } catch (_) {
+        /* not JSON: keep the status line */
+      }
+      throw new ApiError(res.status, `${method} ${path}: ${msg}`);
+    }
+    if (raw) return res;
+    const type = res.headers.get("Content-Type") || "";
+    return type.includes("json") ? res.json() : res.text();
+  }
+  throw new ApiError(401, `${method} ${path}: a valid token is needed`);
+}
+
+/** Wraps a button handler: disables the button while it runs, shows errors. */
+function action(button, fn) {
+  button.addEventListener("click", async (ev) => {
+    ev.preventDefault();
+    button.disabled = true;
+    try {
+      await fn(ev);
+    } catch (e) {
+      showError(e);
+    } finally {
+      button.disabled = false;
+    }
+  });
+}
+
+// ---------------------------------------------------------------- formats
+
+const fmt = (v, digits = 2, unit = "") =>
+  v === null || v === undefined || Number.isNaN(v) ? "—" : `${Number(v).toFixed(digits)}${unit ? " " + unit : ""}`;
+const when = (iso) => (iso ? new Date(iso).toLocaleString() : "—");
+
+function el(tag, attrs = {}, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") e.className = v;
+    else if (k.startsWith("data-")) e.setAttribute(k, v);
+    else e[k] = v;
+  }
+  for (const c of children) e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  return e;
+}
+
+// ---------------------------------------------------------------- charts
+
+/**
+ * Draws line series on a canvas. `series`: [{points: [[x, y]], color, right}],
+ * `right` series on their own axis (given by `opts.right` as [min, max]).
+ */
+function drawChart(canvas, series, opts = {}) {
+  const ctx = canvas.getContext("2d");
+  const W = canvas.width;
+  const H = canvas.height;
+  const pad = { l: 62, r: opts.right ? 48 : 14, t: 12, b: 34 };
+  ctx.clearRect(0, 0, W, H);
+  ctx.font = "12px system-ui, sans-serif";
+  const left = series.filter((s) => !s.right);
+  const all = left.flatMap((s) => s.points);
+  const xs = series.flatMap((s) => s.points.map((p) => p[0]));
+  let [x0, x1] = opts.x || [Math.min(...xs), Math.max(...xs)];
+  let [y0, y1] = [Math.min(...all.map((p) => p[1])), Math.max(...all.map((p) => p[1]))];
+  if (!Number.isFinite(x0) || !Number.isFinite(x1)) [x0, x1] = [0, 1];
+  if (!Number.isFinite(y0) || !Number.isFinite(y1)) [y0, y1] = [-1, 1];
+  if (x1 - x0 < 1e-12) x1 = x0 + 1;
+  if (y1 - y0 < 1e-12) {
+    y0 -= 0.5;
+    y1 += 0.5;
+  }
+  const m = 0.06 * (y1 - y0);
+  y0 -= m;
+  y1 += m;
+  const px = (x) => pad.l + ((x - x0) / (x1 - x0)) * (W - pad.l - pad.r);
+  const py = (y, lo = y0, hi = y1) => H - pad.b - ((y - lo) / (hi - lo)) * (H - pad.t - pad.b);
+  // Grid and ticks.
+  ctx.strokeStyle = "#e3e6ea";
+  ctx.fillStyle = "#5c6773";
+  ctx.lineWidth = 1;
+  for (let k = 0; k <= 4; k++) {
+    const y = y0 + ((y1 - y0) * k) / 4;
+    ctx.beginPath();
+    ctx.moveTo(pad.l, py(y));
+    ctx.lineTo(W - pad.r, py(y));
+    ctx.stroke();
+    ctx.textAlign = "right";
+    ctx.fillText(y.toPrecision(3), pad.l - 6, py(y) + 4);
+    const x = x0 + ((x1 - x0) * k) / 4;
+    ctx.textAlign = "center";
+    ctx.fillText(x.toPrecision(3), px(x), H - pad.b + 16);
+  }
+  if (opts.right) {
+    const [r0, r1] = opts.right;
+    ctx.textAlign = "left";
+    for (const v of [r0, (r0 + r1) / 2, r1]) ctx.fillText(String(v), W - pad.r + 6, py(v, r0, r1) + 4);
+  }
+  ctx.textAlign = "center";
+  if (opts.xlabel) ctx.fillText(opts.xlabel, (pad.l + W - pad.r) / 2, H - 4);
+  if (opts.ylabel) {
+    ctx.save();
+    ctx.translate(12, (pad.t + H - pad.b) / 2);
+    ctx.rotate(-Math.PI / 2);
+    ctx.fillText(opts.ylabel, 0, 0);
+    ctx.restore();
+  }
+  for (const s of series) {
+    ctx.strokeStyle = s.color;
+    ctx.fillStyle = s.color;
+    ctx.lineWidth = s.width || 1.5;
+    const [lo, hi] = s.right ? opts.right : [y0, y1];
+    if (s.dots) {
+      for (const [x, y] of s.points) ctx.fillRect(px(x) - 2.5, py(y, lo, hi) - 2.5, 5, 5);
+      continue;
+    }
+    ctx.beginPath();
+    let pen = false;
+    for (const [x, y] of s.points) {
+      if (y === null || !Number.isFinite(y)) {
+        pen = false;
+        continue;
+      }
+      if (pen) ctx.lineTo(px(x), py(y, lo, hi));
+      else ctx.moveTo(px(x), py(y, lo, hi));
+      pen = true;
+    }
+    ctx.stroke();
+  }
+}
+
+const css = (name) => getComputedStyle(document.documentElement).getPropertyValue(name).trim();
+
+// ---------------------------------------------------------------- tabs
+
+function showTab(name) {
+  for (const b of $$(".tabs button")) b.setAttribute("aria-selected", String(b.dataset.tab === name));
+  for (const s of $$(".tab")) s.hidden = s.dataset.panel !== name;
+  const load = { history: loadHistory, calibration: loadCalibration, positioner: loadPositioner, discrepancy: loadDiscrepancyRuns };
+  if (load[name]) load[name]().catch(showError);
+}
+
+// ---------------------------------------------------------------- status
+
+let lastStatus = null;
+
+function renderStatus(st) {
+  const prevRun = lastStatus ? lastStatus.current_run : null;
+  lastStatus = st;
+  const badge = $("#state-badge");
+  badge.textContent = st.state + (st.phase ? ` · ${st.phase}` : "");
+  badge.className = "badge " + (st.last_error ? "fault" : st.state === "idle" ? "on" : "busy");
+  $("#m-state").textContent = st.state;
+  $("#m-phase").textContent = st.phase || "—";
+  $("#m-run").textContent = st.current_run ?? "—";
+  const ax = st.stepper;
+  $("#m-axis").textContent = ax
+    ? `${fmt(ax.position_mm, 1, "mm")} · ${fmt(ax.velocity_mm_s, 1, "mm/s")} · ${ax.state}${ax.homed ? " · homed" : " · not homed"}`
+    : "—";
+  $("#m-piezo").textContent = `left ${fmt(st.piezo.left_v, 3, "V")}, right ${fmt(st.piezo.right_v, 3, "V")}`;
+  $("#m-link").textContent = st.link || "in process";
+  $("#m-error").textContent = st.last_error || "none";
+  const b = st.blade;
+  $("#b-commanded").textContent =
+    b.commanded_height_um === null ? "raised (0 V)" : `${fmt(b.commanded_height_um, 2, "µm")}, tilt ${fmt(b.commanded_tilt_um, 2, "µm")}`;
+  $("#b-left").textContent = fmt(b.predicted_left_um, 2, "µm");
+  $("#b-right").textContent = fmt(b.predicted_right_um, 2, "µm");
+  $("#b-reach").textContent = `0 … ${fmt(b.max_level_um, 1, "µm")}`;
+  $("#b-model").textContent = `${b.model_id}${b.state_known ? "" : " (state unknown: a wipe-out runs first)"}`;
+  if (st.current_run !== null && st.current_run !== prevRun) {
+    live.reset(st.current_run);
+  }
+  if (prevRun !== null && st.current_run !== prevRun && !$("#tab-history").hidden) loadHistory().catch(showError);
+}
+
+// ---------------------------------------------------------------- live stream
+
+const live = {
+  run: null,
+  t0: null,
+  samples: [], // [t, fx, fz, position]
+  count: 0,
+  lost: 0,
+  reset(run) {
+    this.run = run;
+    this.t0 = null;
+    this.samples = [];
+    this.count = 0;
+    this.lost = 0;
+    $("#live-run").textContent = `run ${run}`;
+    this.show();
+  },
+  add(msg) {
+    if (msg.run !== null && msg.run !== this.run) this.reset(msg.run);
+    this.lost += msg.lost_before || 0;
+    for (const s of msg.samples) {
+      if (this.t0 === null) this.t0 = s.t_s;
+      this.samples.push([s.t_s - this.t0, s.fx_n, s.fz_n, s.position]);
+    }
+    this.count += msg.samples.length;
+    const tEnd = this.samples.length ? this.samples[this.samples.length - 1][0] : 0;
+    const keep = this.samples.findIndex((p) => p[0] >= tEnd - LIVE_WINDOW_S);
+    if (keep > 0) this.samples.splice(0, keep);
+    this.dirty = true;
+  },
+  show() {
+    const c = $("#live-count");
+    c.textContent = String(this.count);
+    c.dataset.count = String(this.count);
+    $("#live-lost").textContent = this.lost ? ` (${this.lost} lost)` : "";
+    const pts = (k) => this.samples.map((p) => [p[0], p[k]]);
+    const tEnd = this.samples.length ? this.samples[this.samples.length - 1][0] : LIVE_WINDOW_S;
+    drawChart(
+      $("#live-chart"),
+      [
+        { points: pts(1), color: css("--fx") },
+        { points: pts(2), color: css("--fz") },
+        { points: pts(3), color: css("--pos"), right: true, width: 1 },
+      ],
+      { x: [Math.max(0, tEnd - LIVE_WINDOW_S), Math.max(tEnd, LIVE_WINDOW_S)], right: [-1, 1], xlabel: "time in the pass, s", ylabel: "force, N" },
+    );
+  },
+};
+
+let stream = null;
+let streamRetry = 1000;
+
+function connectStream() {
+  if (stream) stream.close();
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  const q = token.get() ? `?access_token=${encodeURIComponent(token.get())}` : "";
+  const ws = new WebSocket(`${proto}//${location.host}${API}/stream${q}`);
+  stream = ws;
+  const badge = $("#link-badge");
+  ws.onopen = () => {
+    streamRetry = 1000;
+    badge.textContent = "live";
+    badge.className = "badge on";
+  };
+  ws.onmessage = (ev) => {
+    const msg = JSON.parse(ev.data);
+    if (msg.type === "status") renderStatus(msg.status);
+    else if (msg.type === "samples") live.add(msg);
+    else if (msg.type === "sequence" && !$("#tab-calibration").hidden) loadCalibration().catch(() => {});
+  };
+  ws.onclose = () => {
+    if (stream !== ws) return;
+    badge.textContent = "offline";
+    badge.className = "badge off";
+    // The stream is refused without a valid token: the API asks for one.
+    api("GET", "/status").then(renderStatus).catch(() => {});
+    setTimeout(connectStream, streamRetry);
+    streamRetry = Math.min(streamRetry * 2, 15000);
+  };
+}
+
+function animate() {
+  if (live.dirty) {
+    live.dirty = false;
+    live.show();
+  }
+  requestAnimationFrame(animate);
+}
+
+// ---------------------------------------------------------------- operate
+
+function numberFields(form) {
+  const out = {};
+  for (const input of form.querySelectorAll("input")) {
+    if (input.value.trim() === "") continue;
+    out[input.name] = Number(input.value);
+  }
+  return out;
+}
+
+function setupOperate() {
+  action($("#stop"), async () => {
+    const r = await api("POST", "/stop");
+    showMessage(r.aborted_run ? `Stopped: run ${r.aborted_run} aborted, blade up.` : "Stopped: blade up, axis held.", "info");
+  });
+  action($("#home"), async () => {
+    await api("POST", "/home");
+    showMessage("Axis homed.", "info");
+  });
+  action($("#clear-alarm"), async () => {
+    await api("POST", "/alarm/clear");
+    showMessage("Alarm cleared.", "info");
+  });
+  $("#blade-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const btn = ev.target.querySelector("button");
+    btn.disabled = true;
+    try {
+      const body = numberFields(ev.target);
+      body.tilt_um = body.tilt_um ?? 0;
+      const b = await api("PUT", "/blade", body);
+      showMessage(`Blade at ${fmt(b.commanded_height_um, 2, "µm")} (left ${fmt(b.predicted_left_um, 2)}, right ${fmt(b.predicted_right_um, 2)} µm predicted).`, "info");
+    } catch (e) {
+      showError(e);
+    } finally {
+      btn.disabled = false;
+    }
+  });
+  $("#recoat-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const btn = $("#recoat-start");
+    btn.disabled = true;
+    try {
+      const r = await api("POST", "/recoats", numberFields(ev.target));
+      $("#recoat-result").textContent = `Run ${r.id} ${r.state}.`;
+      $("#recoat-result").dataset.run = String(r.id);
+    } catch (e) {
+      showError(e);
+    } finally {
+      btn.disabled = false;
+    }
+  });
+}
+
+// ---------------------------------------------------------------- history
+
+async function loadHistory() {
+  const f = new FormData($("#history-filter"));
+  const q = new URLSearchParams({ limit: "100" });
+  if (f.get("status")) q.set("status", f.get("status"));
+  if (f.get("kind")) q.set("kind", f.get("kind"));
+  const { runs } = await api("GET", `/runs?${q}`);
+  const body = $("#history-table tbody");
+  body.replaceChildren();
+  for (const r of runs) {
+    const p = r.params || {};
+    const tr = el(
+      "tr",
+      { "data-run": String(r.id), "data-state": r.state },
+      el("td", {}, r.id),
+      el("td", {}, r.kind),
+      el("td", {}, el("span", { class: `st ${r.state}` }, r.state)),
+      el("td", {}, when(r.started_at || r.created_at)),
+      el("td", {}, p.velocity_mm_s !== undefined ? fmt(p.velocity_mm_s, 1, "mm/s") : "—"),
+      el("td", {}, p.layer_um !== undefined ? fmt(p.layer_um, 0, "µm") : "—"),
+      el("td", {}, r.summary ? fmt(r.summary.fx_mean_n * 1000, 2, "mN") : "—"),
+      el("td", {}, r.summary ? r.summary.samples : "—"),
+    );
+    const actions = el("td");
+    if (r.trace_file) {
+      const dl = el("button", { type: "button", class: "quiet", title: "Download the force trace (CSV)" }, "Trace");
+      dl.dataset.action = "trace";
+      action(dl, () => downloadTrace(r.id));
+      const plot = el("button", { type: "button", class: "quiet" }, "Plot");
+      plot.dataset.action = "plot";
+      action(plot, () => plotRun(r.id));
+      actions.append(dl, plot);
+    }
+    if (r.message) actions.append(el("span", { class: "note", title: r.message }, r.message.slice(0, 60)));
+    tr.append(actions);
+    body.append(tr);
+  }
+  if (!runs.length) body.append(el("tr", {}, el("td", { colSpan: 9, class: "note" }, "No runs match.")));
+}
+
+async function downloadTrace(id) {
+  const res = await api("GET", `/runs/${id}/trace`, undefined, { raw: true });
+  const blob = await res.blob();
+  const url = URL.createObjectURL(blob);
+  const a = el("a", { href: url, download: `run-${id}-trace.csv` });
+  document.body.append(a);
+  a.click();
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10000);
+}
+
+function parseTrace(text) {
+  const lines = text.trim().split("\n");
+  const head = lines[0].split(",");
+  const col = (n) => head.indexOf(n);
+  const [ix, ifx, ifz] = [col("x_mm"), col("fx_n"), col("fz_n")];
+  const rows = lines.slice(1).map((l) => l.split(","));
+  // At most ~2000 points on screen: every k-th row.
+  const k = Math.max(1, Math.floor(rows.length / 2000));
+  const pick = rows.filter((_, i) => i % k === 0);
+  return {
+    fx: pick.map((r) => [Number(r[ix]), Number(r[ifx])]),
+    fz: pick.map((r) => [Number(r[ix]), Number(r[ifz])]),
+    rows: rows.length,
+  };
+}
+
+async function plotRun(id) {
+  const text = await api("GET", `/runs/${id}/trace`);
+  const t = parseTrace(text);
+  $("#panel-run-plot").hidden = false;
+  $("#run-plot-title").textContent = `Run ${id}: ${t.rows} samples`;
+  drawChart($("#run-chart"), [
+    { points: t.fx, color: css("--fx") },
+    { points: t.fz, color: css("--fz") },
+  ], { xlabel: "blade position x, mm", ylabel: "force, N" });
+  $("#panel-run-plot").scrollIntoView({ block: "nearest" });
+}
+
+// ---------------------------------------------------------------- calibration
+
+const G = 9.80665e-3; // N per gram
+
+async function loadCalibration() {
+  // A session exists only if a calibration run does (saves a 404).
+  const { runs } = await api("GET", "/runs?kind=calibration&limit=1");
+  let s = null;
+  if (runs.length) {
+    try {
+      s = await api("GET", "/calibration/sequence");
+    } catch (e) {
+      if (e.status !== 404) throw e; // none since the daemon started
+    }
+  }
+  renderCalibration(s);
+}
+
+function renderCalibration(s) {
+  const open = s && (s.state === "waiting_for_operator" || s.state === "measuring");
+  $("#cal-start").disabled = !!open;
+  $("#cal-confirm").disabled = !(s && s.state === "waiting_for_operator");
+  $("#cal-cancel").disabled = !open;
+  $("#cal-sim-place").hidden = !(open && simulated);
+  if (!s) {
+    $("#cal-state").textContent = "No session since the daemon started.";
+    return;
+  }
+  $("#cal-state").textContent = `Session ${s.id}: ${s.state.replaceAll("_", " ")}${s.error ? ` — ${s.error}` : ""}`;
+  $("#cal-prompt").textContent = s.prompt || "";
+  $("#cal-progress").textContent = `${s.readings.length} of ${s.steps} readings`;
+  calSession = s;
+  const normal = [];
+  const shear = [];
+  for (const [step, r] of s.readings) {
+    const load = step.mass_g * G;
+    if (step.axis === "normal") normal.push([load, r.mean_uv[0] + r.mean_uv[1]]);
+    else shear.push([load, r.mean_uv[2] + r.mean_uv[3]]);
+  }
+  drawChart($("#cal-chart"), [
+    { points: normal, color: css("--fz"), dots: true },
+    { points: shear, color: css("--fx"), dots: true },
+  ], { xlabel: "load, N", ylabel: "signal, µV" });
+  const box = $("#cal-result");
+  box.replaceChildren();
+  if (s.result) {
+    box.append(
+      el("p", {}, el("strong", {}, "Calibration "), s.result.calibration_id),
+      el("p", {}, "File: ", s.result.calibration_file),
+    );
+    const details = el("details", {}, el("summary", {}, "Fit report"), el("pre", {}, JSON.stringify(s.result.calibration, null, 2)));
+    box.append(details);
+  } else {
+    box.textContent = "No fit yet: it is made when the last reading is taken.";
+  }
+}
+
+let calSession = null;
+let simulated = false;
+
+function setupCalibration() {
+  action($("#cal-start"), async () => renderCalibration(await api("POST", "/calibration/sequence", {})));
+  action($("#cal-confirm"), async () => renderCalibration(await api("POST", "/calibration/sequence/confirm", {})));
+  action($("#cal-cancel"), async () => renderCalibration(await api("DELETE", "/calibration/sequence")));
+  action($("#cal-sim-place"), async () => {
+    const step = calSession && calSession.current;
+    if (!step) return;
+    if (step.mass_g > 0) await api("PUT", "/sim/load", { mass_g: step.mass_g, axis: step.axis, position: step.position });
+    else await api("DELETE", "/sim/load");
+    showMessage(step.mass_g > 0 ? `${step.mass_g} g ${step.axis} at ${step.position} on the simulated blade.` : "Simulated blade unloaded.", "info");
+  });
+}
+
+// ---------------------------------------------------------------- positioner
+
+async function loadPositioner() {
+  const m = await api("GET", "/blade/model");
+  $("#pos-model-id").textContent = `${m.id} · reach ${fmt(m.max_level_um, 1, "µm")}`;
+  drawChart($("#pos-chart"), [
+    { points: m.left.up, color: css("--fx") },
+    { points: m.left.down, color: css("--fx"), width: 1 },
+    { points: m.right.up, color: css("--fz") },
+    { points: m.right.down, color: css("--fz"), width: 1 },
+  ], { xlabel: "DAQ output, V", ylabel: "height, µm" });
+}
+
+function setupPositioner() {
+  action($("#pos-identify"), async () => {
+    $("#pos-result").textContent = "Sweep running…";
+    try {
+      const r = await api("POST", "/blade/identify");
+      const box = $("#pos-result");
+      box.replaceChildren(el("p", {}, `${r.rows} samples recorded in ${r.sweep_file}.`));
+      if (r.model_file) box.append(el("p", {}, `Fitted model (not yet in use): ${r.model_file}. Name it in positioner.model_file to use it.`));
+      else box.append(el("p", {}, "No height gauge: the sweep holds the voltages to merge with the gauge's own log."));
+      if (r.fit) box.append(el("pre", {}, JSON.stringify(r.fit, null, 2)));
+    } catch (e) {
+      $("#pos-result").textContent = "";
+      throw e;
+    }
+  });
+}
+
+// ---------------------------------------------------------------- discrepancy
+
+async function loadDiscrepancyRuns() {
+  const { runs } = await api("GET", "/runs?limit=200");
+  const box = $("#disc-runs");
+  box.replaceChildren();
+  const usable = runs.filter((r) => ["identification", "calibration", "sequence"].includes(r.kind) && r.state === "completed").reverse();
+  for (const r of usable) {
+    const cb = el("input", { type: "checkbox", value: String(r.id) });
+    box.append(el("label", {}, cb, `run ${r.id} · ${r.kind} · ${when(r.started_at)}`));
+  }
+  if (!usable.length) box.append(el("p", { class: "note" }, "No completed identification sweeps or calibration sessions yet."));
+}
+
+function renderReport(r) {
+  const box = $("#disc-report");
+  box.replaceChildren(el("p", { class: "verdict" }, `Verdict: ${r.verdict}`));
+  for (const a of r.accepted) {
+    const params = Object.entries(a.parameters).map(([k, v]) => `${k} = ${fmt(v.value, 4)} ± ${fmt(v.stderr, 4)}`).join(", ");
+    box.append(el("p", {}, el("strong", {}, a.effect), ` (ΔBIC ${fmt(a.delta_bic, 1)}; held-out ${fmt(a.heldout_before, 3)} → ${fmt(a.heldout_after, 3)}): ${params}`));
+  }
+  if (r.ambiguous_between.length) {
+    box.append(el("p", {}, `Ambiguous between ${r.ambiguous_between.join(" and ")}. ${r.discriminating_measurement ? "Would tell them apart: " + r.discriminating_measurement : ""}`));
+  }
+  const g = r.gap;
+  box.append(el("p", {}, `Gap (${g.metric}): training ${fmt(g.train_before, 3)} → ${fmt(g.train_after, 3)}, held out ${fmt(g.heldout_before, 3)} → ${fmt(g.heldout_after, 3)}`));
+  const where = el("ul");
+  for (const w of r.where) where.append(el("li", {}, `${w.run}: ${w.region} (${fmt(w.residual, 3)})`));
+  box.append(el("p", {}, "Where the base model disagrees most:"), where);
+}
+
+function setupDiscrepancy() {
+  action($("#disc-run"), async () => {
+    const ids = $$("#disc-runs input:checked").map((c) => Number(c.value));
+    if (ids.length < 2) throw new Error("Choose at least two runs: the last third is held out to judge the fit.");
+    $("#disc-report").textContent = "Running the workflow…";
+    const r = await api("POST", "/discrepancy", { runs: ids });
+    renderReport(r);
+    const res = await api("GET", `/discrepancy/${encodeURIComponent(r.id)}/fit.svg`, undefined, { raw: true });
+    const img = $("#disc-plot");
+    img.src = URL.createObjectURL(await res.blob());
+    img.hidden = false;
+  });
+}
+
+// ---------------------------------------------------------------- start
+
+async function start() {
+  for (const b of $$(".tabs button")) b.addEventListener("click", () => showTab(b.dataset.tab));
+  $("#history-filter").addEventListener("change", () => loadHistory().catch(showError));
+  $("#history-filter").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    loadHistory().catch(showError);
+  });
+  $("#token-button").addEventListener("click", () => askToken());
+  setupOperate();
+  setupCalibration();
+  setupPositioner();
+  setupDiscrepancy();
+  live.show();
+  requestAnimationFrame(animate);
+  try {
+    const page = await (await fetch("/dashboard/config.json")).json();
+    simulated = page.simulated;
+    // Ask for the token before the first call rather than after a refusal.
+    if (page.auth && !token.get()) await askToken();
+    renderStatus(await api("GET", "/status"));
+  } catch (e) {
+    showError(e);
+  }
+  connectStream();
+  setInterval(() => {
+    if (!$("#tab-history").hidden) loadHistory().catch(() => {});
+  }, 5000);
+}
+
+document.addEventListener("DOMContentLoaded", start);

@@ -1,0 +1,183 @@
+// Drives the dashboard in headless Chromium against a running daemon on
+// the simulated machine. Run by tests/dashboard.rs, which starts the daemon
+// and passes:
+//   RECOATER_URL     the daemon's base URL (http://127.0.0.1:PORT)
+//   RECOATER_TOKEN   an operator token (the daemon runs with auth on)
+//   SCREENSHOT_DIR   where to write one PNG per panel
+//   CHROMIUM         the browser (default /usr/bin/chromium)
+// Prints one JSON line with what it saw; exits non-zero on the first
+// failed expectation, naming it.
+import { chromium } from "playwright-core";
+import { mkdirSync, readFileSync } from "node:fs";
+import { join } from "node:path";
+
+const base = process.env.RECOATER_URL;
+const token = process.env.RECOATER_TOKEN;
+const shots = process.env.SCREENSHOT_DIR;
+if (!base || !token || !shots) {
+  console.error("RECOATER_URL, RECOATER_TOKEN and SCREENSHOT_DIR must be set");
+  process.exit(2);
+}
+mkdirSync(shots, { recursive: true });
+
+const browser = await chromium.launch({
+  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
+  args: [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+  ],
+});
+const seen = { consoleErrors: [], foreignRequests: [] };
+let step = "start";
+try {
+  // A tablet-size screen.
+  const context = await browser.newContext({ acceptDownloads: true, viewport: { width: 1180, height: 820 } });
+  const page = await context.newPage();
+  page.setDefaultTimeout(60000);
+  page.on("console", (m) => {
+    if (m.type() === "error") seen.consoleErrors.push(m.text());
+  });
+  page.on("pageerror", (e) => seen.consoleErrors.push(`uncaught: ${e.message}`));
+  page.on("request", (r) => {
+    const u = r.url();
+    if (!u.startsWith(base) && !u.startsWith("blob:") && !u.startsWith("data:") && !u.startsWith(base.replace("http", "ws"))) {
+      seen.foreignRequests.push(u);
+    }
+  });
+  const shot = (name) => page.screenshot({ path: join(shots, `${name}.png`), fullPage: true });
+
+  step = "load the page and enter the token";
+  await page.goto(`${base}/`);
+  await page.waitForSelector("#token-dialog[open]");
+  await page.fill("#token-input", token);
+  await page.click("#token-form button[type=submit]");
+  await page.waitForSelector("#link-badge.on");
+  await page.waitForFunction(() => document.querySelector("#m-state").textContent === "idle");
+  seen.tokenKept = await page.evaluate(() => sessionStorage.getItem("recoater.token") !== null);
+
+  step = "start a recoat from the form";
+  await page.fill("#recoat-form [name=velocity_mm_s]", "50");
+  await page.fill("#recoat-form [name=layer_um]", "40");
+  await page.click("#recoat-start");
+  const run1 = Number(await (await page.waitForSelector("#recoat-result[data-run]")).getAttribute("data-run"));
+  seen.run1 = run1;
+
+  step = "see the live chart receive samples";
+  await page.waitForFunction(() => Number(document.querySelector("#live-count").dataset.count) >= 200);
+  seen.liveSamples = Number(await page.getAttribute("#live-count", "data-count"));
+  await shot("operate");
+
+  step = "see the run in the history as completed";
+  await page.click("button[data-tab=history]");
+  await page.waitForSelector(`#history-table tr[data-run="${run1}"][data-state="completed"]`, { timeout: 90000 });
+
+  step = "download its trace";
+  const [download] = await Promise.all([
+    page.waitForEvent("download"),
+    page.click(`#history-table tr[data-run="${run1}"] button[data-action=trace]`),
+  ]);
+  const csv = readFileSync(await download.path(), "utf8").trim().split("\n");
+  seen.traceFile = download.suggestedFilename();
+  seen.traceHeader = csv[0];
+  seen.traceRows = csv.length - 1;
+  if (!csv[0].startsWith("t_s,x_mm,fx_n,fz_n")) throw new Error(`trace header ${csv[0]}`);
+
+  step = "open the run's plot";
+  await page.click(`#history-table tr[data-run="${run1}"] button[data-action=plot]`);
+  await page.waitForSelector("#panel-run-plot:not([hidden])");
+  await shot("history");
+
+  step = "press Stop during a second recoat";
+  await page.click("button[data-tab=operate]");
+  await page.fill("#recoat-form [name=velocity_mm_s]", "5");
+  await page.click("#recoat-start");
+  await page.waitForFunction(
+    (prev) => Number(document.querySelector("#recoat-result").dataset.run) > prev,
+    run1,
+  );
+  const run2 = Number(await page.getAttribute("#recoat-result", "data-run"));
+  seen.run2 = run2;
+  // Stop in the middle of its pass, once the chart has its samples.
+  await page.waitForFunction(() => document.querySelector("#m-phase").textContent === "pass");
+  await page.waitForFunction(() => document.querySelector("#live-run").textContent.includes(document.querySelector("#recoat-result").dataset.run));
+  await page.waitForFunction(() => Number(document.querySelector("#live-count").dataset.count) >= 50);
+  await page.click("#stop");
+  await page.waitForSelector(`#messages .message.info >> text=run ${run2} aborted`);
+  await page.waitForFunction(() => document.querySelector("#m-piezo").textContent.startsWith("left 0.000 V, right 0.000 V"));
+  seen.piezoAfterStop = await page.textContent("#m-piezo");
+
+  step = "see the second run aborted";
+  await page.click("button[data-tab=history]");
+  await page.selectOption("#history-filter [name=status]", "aborted");
+  await page.waitForSelector(`#history-table tr[data-run="${run2}"][data-state="aborted"]`);
+  await page.selectOption("#history-filter [name=status]", "");
+
+  step = "calibration: start the weight sequence and take the zero reading";
+  await page.click("button[data-tab=calibration]");
+  await page.click("#cal-start");
+  await page.waitForSelector("#cal-confirm:not([disabled])");
+  seen.calPrompt = await page.textContent("#cal-prompt");
+  await page.click("#cal-confirm");
+  await page.waitForFunction(() => document.querySelector("#cal-progress").textContent.startsWith("1 of"));
+  await page.waitForSelector("#cal-sim-place:not([hidden])");
+  await page.click("#cal-sim-place");
+  await page.waitForSelector("#cal-confirm:not([disabled])");
+  await page.click("#cal-confirm");
+  await page.waitForFunction(() => document.querySelector("#cal-progress").textContent.startsWith("2 of"));
+  await shot("calibration");
+  await page.click("#cal-cancel");
+  await page.waitForSelector("#cal-start:not([disabled])");
+
+  step = "home the axis after the stop";
+  await page.click("button[data-tab=operate]");
+  await page.click("#home");
+  await page.waitForSelector("#messages .message.info >> text=Axis homed");
+
+  step = "positioner: the model's loops and two identification sweeps";
+  await page.click("button[data-tab=positioner]");
+  await page.waitForFunction(() => document.querySelector("#pos-model-id").textContent.includes("reach"));
+  for (let k = 0; k < 2; k++) {
+    await page.click("#pos-identify");
+    await page.waitForFunction(() => document.querySelector("#pos-result").textContent.includes("samples recorded"), null, { timeout: 120000 });
+    await page.waitForSelector("#pos-identify:not([disabled])");
+  }
+  await shot("positioner");
+
+  step = "discrepancy: the workflow on the two sweeps";
+  await page.click("button[data-tab=discrepancy]");
+  await page.waitForFunction(() => document.querySelectorAll("#disc-runs input").length >= 2);
+  const boxes = await page.$$("#disc-runs input");
+  for (const b of boxes.slice(-2)) await b.check();
+  await page.click("#disc-run");
+  await page.waitForSelector("#disc-report .verdict", { timeout: 120000 });
+  await page.waitForSelector("#disc-plot:not([hidden])");
+  await page.waitForFunction(() => document.querySelector("#disc-plot").naturalWidth > 0);
+  seen.verdict = await page.textContent("#disc-report .verdict");
+  await shot("discrepancy");
+
+  step = "a refused request shows the daemon's message";
+  await page.click("button[data-tab=operate]");
+  await page.fill("#blade-form [name=height_um]", "5000");
+  await page.click("#blade-form button[type=submit]");
+  const msg = await (await page.waitForSelector("#messages .message:not(.info)")).textContent();
+  seen.errorMessage = msg.replace(/×$/, "");
+
+  step = "no console errors, nothing fetched from elsewhere";
+  // The refused request above is a 422 the page shows; Chromium logs it as
+  // a failed resource, which is expected and not an error of the page.
+  seen.consoleErrors = seen.consoleErrors.filter((t) => !(t.includes("422") && t.includes("Failed to load resource")));
+  if (seen.consoleErrors.length) throw new Error(`console errors: ${seen.consoleErrors.join(" | ")}`);
+  if (seen.foreignRequests.length) throw new Error(`requests off the daemon: ${seen.foreignRequests.join(" ")}`);
+  console.log(JSON.stringify(seen));
+} catch (e) {
+  console.error(`dashboard e2e failed at "${step}": ${e.message}`);
+  console.error(JSON.stringify(seen));
+  process.exitCode = 1;
+} finally {
+  await browser.close();
+}
