@@ -24,7 +24,7 @@ pub struct Failure {
     pub message: String,
 }
 
-fn bad(message: impl Into<String>) -> Failure {
+pub(crate) fn bad(message: impl Into<String>) -> Failure {
     Failure {
         code: 2,
         message: message.into(),
@@ -45,6 +45,12 @@ pub enum DemCmd {
     Recoat(RecoatArgs),
     /// Angle of repose of a lifted column: writes `metrics.json` in `--out`.
     Repose(ReposeArgs),
+    /// A parameter study: every point of a study file (docs/studies.md),
+    /// on this machine or on a Slurm cluster, into `--out`.
+    Sweep(crate::study::SweepArgs),
+    /// One task of a study (what the executors run; not for people).
+    #[command(hide = true)]
+    SweepTask(crate::study::TaskArgs),
 }
 
 /// Powder and contact flags shared by both scenarios.
@@ -311,7 +317,7 @@ struct ReposeReport<'a> {
 
 /// Writes `bytes` to `path` through a temporary file in the same
 /// directory, so a reader never sees a partial file.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Failure> {
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Failure> {
     let fail = |e: std::io::Error| Failure {
         code: 1,
         message: format!("{}: {e}", path.display()),
@@ -328,7 +334,7 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Failure> {
         })
 }
 
-fn create_dir(dir: &Path) -> Result<(), Failure> {
+pub(crate) fn create_dir(dir: &Path) -> Result<(), Failure> {
     std::fs::create_dir_all(dir).map_err(|e| Failure {
         code: 1,
         message: format!("{}: {e}", dir.display()),
@@ -399,6 +405,64 @@ impl ProgressLine {
     }
 }
 
+/// Runs a recoat or repose scenario without output files or progress line
+/// and returns its scalar metrics by name (what `metrics.json` holds
+/// beside the parameters, the packing profile and the stage times): the
+/// unit of a parameter study.
+///
+/// # Errors
+/// [`Failure`]: 2 for bad parameters, 1 when the scenario fails.
+pub fn scenario_metrics(
+    cmd: &DemCmd,
+) -> Result<serde_json::Map<String, serde_json::Value>, Failure> {
+    let value = match cmd {
+        DemCmd::Recoat(a) => {
+            let r = run_recoat(&a.params()?, |_| {})?;
+            let m = &r.metrics;
+            serde_json::to_value(RecoatReport {
+                packing_fraction_mean: m.packing_fraction_mean,
+                packing_fraction_std: m.packing_fraction_std,
+                roughness_um: m.roughness_um,
+                fx_mean_n_per_m: m.fx_mean_n_per_m,
+                fx_rms_n_per_m: m.fx_rms_n_per_m,
+                fz_mean_n_per_m: m.fz_mean_n_per_m,
+                fz_rms_n_per_m: m.fz_rms_n_per_m,
+                particles: m.particles,
+                steps: m.steps,
+                wall_time_s: m.wall_time_s,
+                stage_times: m.stage_times,
+                packing_bins: &r.packing_bins,
+                params: &r.params,
+            })
+        }
+        DemCmd::Repose(a) => {
+            let r = run_repose(&a.params()?, |_| {})?;
+            serde_json::to_value(ReposeReport {
+                angle_deg: r.angle_deg,
+                left_deg: r.left_deg,
+                right_deg: r.right_deg,
+                height_um: r.height_um,
+                particles: r.particles,
+                particles_on_platform: r.particles_on_platform,
+                steps: r.steps,
+                wall_time_s: r.wall_time_s,
+                params: &r.params,
+            })
+        }
+        DemCmd::Sweep(_) | DemCmd::SweepTask(_) => {
+            return Err(bad("a study runs recoat or repose scenarios only"));
+        }
+    }
+    .expect("reports serialize");
+    let serde_json::Value::Object(mut map) = value else {
+        unreachable!("reports are objects")
+    };
+    for k in ["params", "packing_bins", "stage_times"] {
+        map.remove(k);
+    }
+    Ok(map)
+}
+
 /// Runs `recoater dem …`; returns the summary line to print.
 ///
 /// # Errors
@@ -406,6 +470,8 @@ impl ProgressLine {
 /// output errors.
 pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
     match cmd {
+        DemCmd::Sweep(a) => crate::study::sweep(a),
+        DemCmd::SweepTask(a) => crate::study::task(a),
         DemCmd::Recoat(a) => {
             let p = a.params()?;
             let mut line = ProgressLine::new();

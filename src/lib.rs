@@ -21,6 +21,7 @@ pub mod positioner;
 pub mod recoat;
 pub mod runs;
 pub mod sequence;
+pub mod study;
 pub mod trace;
 
 use std::future::Future;

@@ -1,0 +1,339 @@
+//! DEM parameter studies (issue 11) through the real binary: the local
+//! executor, resuming after Ctrl-C, a changed study refused, a failing
+//! point reported without stopping the others, bad study files, and the
+//! Slurm executor on a real single-node cluster (started by
+//! `.ci/slurm-cluster.sh`; with `RECOATER_TEST_SLURM=required`, as in
+//! `.ci/run`, a missing cluster fails the test instead of skipping it).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// Six repose points of the coarse powder with a short column (about a
+/// second each).
+const SIX: &str = r#"
+name = "six repose points"
+scenario = "repose"
+seeds = 1
+metrics = ["angle_deg", "particles_on_platform"]
+
+[fixed]
+powder = "45-106"
+column_height_um = 500
+
+[sweep]
+surface_energy = [0.0, 0.5, 1.0]
+rolling = [0.05, 0.2]
+
+[slurm]
+cpus = 1
+memory_mb = 500
+time_limit = "00:10:00"
+poll_s = 0.5
+
+[[plot]]
+file = "angle.svg"
+x = "surface_energy"
+lines = "rolling"
+metrics = ["angle_deg"]
+"#;
+
+fn recoater(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn write(dir: &Path, name: &str, body: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, body).unwrap();
+    p
+}
+
+fn sweep(study: &Path, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "dem",
+        "sweep",
+        study.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    recoater(&args)
+}
+
+/// results.csv without the wall times: (task, parameters and metrics).
+fn results(out: &Path) -> Vec<String> {
+    let t = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let mut lines = t.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(head.last(), Some(&"wall_time_s"), "{head:?}");
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            f[..f.len() - 1].join(",")
+        })
+        .collect()
+}
+
+fn slurm_available() -> bool {
+    let up = Command::new("sinfo")
+        .args(["-h", "-o", "%T"])
+        .output()
+        .is_ok_and(|o| o.status.success() && String::from_utf8_lossy(&o.stdout).contains("idle"));
+    if !up {
+        assert_ne!(
+            std::env::var("RECOATER_TEST_SLURM").as_deref(),
+            Ok("required"),
+            "no idle Slurm node: start one with `.ci/slurm-cluster.sh start`"
+        );
+        eprintln!("skipped: no Slurm cluster here (`.ci/slurm-cluster.sh start` makes one)");
+    }
+    up
+}
+
+/// The six-point study on the local executor and on the real Slurm
+/// cluster gives the same results, seed for seed (the DEM does not depend
+/// on where or with how many threads it runs), and the plot.
+#[test]
+fn a_study_on_slurm_matches_the_local_executor() {
+    if !slurm_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let study = write(dir.path(), "six.toml", SIX);
+    let local = dir.path().join("local");
+    let o = sweep(&study, &local, &["--jobs", "2"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let on_slurm = dir.path().join("slurm");
+    let o = sweep(&study, &on_slurm, &["--executor", "slurm"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let log = text(&o);
+    assert!(log.contains("slurm: job "), "{log}");
+    let script = std::fs::read_to_string(on_slurm.join("slurm/study.sbatch")).unwrap();
+    for line in [
+        "#SBATCH --array=0-5",
+        "#SBATCH --cpus-per-task=1",
+        "#SBATCH --mem=500M",
+        "#SBATCH --time=00:10:00",
+    ] {
+        assert!(script.contains(line), "{script}");
+    }
+    let (a, b) = (results(&local), results(&on_slurm));
+    assert_eq!(a.len(), 6);
+    assert_eq!(a, b, "local and Slurm results differ");
+    // Cohesion steepens the heap at both rolling resistances.
+    let angle = |r: &str| r.split(',').nth(5).unwrap().parse::<f64>().unwrap();
+    assert!(
+        angle(&a[2]) > angle(&a[0]) && angle(&a[5]) > angle(&a[3]),
+        "{a:?}"
+    );
+    for d in [&local, &on_slurm] {
+        let svg = std::fs::read_to_string(d.join("angle.svg")).unwrap();
+        assert!(
+            svg.contains("<svg") && svg.contains("rolling = 0.05"),
+            "plot"
+        );
+    }
+    // A rerun on Slurm finds everything done and submits nothing.
+    let o = sweep(&study, &on_slurm, &["--executor", "slurm"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("6 finished before, 0 to run"),
+        "{}",
+        text(&o)
+    );
+    assert!(!text(&o).contains("slurm: job "), "{}", text(&o));
+}
+
+/// Ctrl-C during a local study ends it with nothing half-written; the
+/// rerun runs only the unfinished tasks and leaves the finished results
+/// untouched; a changed study file is refused for that directory.
+#[test]
+fn an_interrupted_study_resumes_and_a_changed_one_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let body = SIX.replace("rolling = [0.05, 0.2]", "rolling = [0.05, 0.1, 0.2, 0.3]");
+    let study = write(dir.path(), "twelve.toml", &body);
+    let out = dir.path().join("out");
+    let child = Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .args(["dem", "sweep", study.to_str().unwrap(), "--out"])
+        .arg(&out)
+        .args(["--jobs", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let points = out.join("points");
+    let count = || {
+        std::fs::read_dir(&points).map_or(0, |d| {
+            d.filter_map(Result::ok)
+                .filter(|e| {
+                    let n = e.file_name().to_string_lossy().to_string();
+                    n.starts_with("task-") && n.ends_with(".json")
+                })
+                .count()
+        })
+    };
+    let start = Instant::now();
+    while count() < 3 {
+        assert!(start.elapsed() < Duration::from_secs(120), "no progress");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let r = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(r.success());
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(text(&o).contains("interrupted"), "{}", text(&o));
+    // Every file in points/ is a whole result; no temporary is read back.
+    let mut finished = Vec::new();
+    for e in std::fs::read_dir(&points).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        if name.starts_with("task-") {
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+            assert!(v["metrics"]["angle_deg"].is_number(), "{name}: {v}");
+            finished.push((p.clone(), std::fs::read(&p).unwrap()));
+        }
+    }
+    let k = finished.len();
+    assert!((3..12).contains(&k), "{k} finished of 12");
+    let o = sweep(&study, &out, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains(&format!("{k} finished before, {} to run", 12 - k)),
+        "{}",
+        text(&o)
+    );
+    assert!(text(&o).contains(&format!("12 of 12 tasks done ({} this run)", 12 - k)));
+    for (p, bytes) in &finished {
+        assert_eq!(
+            &std::fs::read(p).unwrap(),
+            bytes,
+            "{} was rewritten",
+            p.display()
+        );
+    }
+    assert_eq!(results(&out).len(), 12);
+
+    // The study changed (another column): refused, nothing touched.
+    let changed = write(
+        dir.path(),
+        "twelve.toml",
+        &body.replace("column_height_um = 500", "column_height_um = 520"),
+    );
+    let before = std::fs::read(out.join("results.csv")).unwrap();
+    let o = sweep(&changed, &out, &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("another study"), "{}", text(&o));
+    assert_eq!(std::fs::read(out.join("results.csv")).unwrap(), before);
+    // Resources and plots are not part of the study's identity.
+    let o = sweep(
+        &write(
+            dir.path(),
+            "twelve.toml",
+            &body.replace("memory_mb = 500", "memory_mb = 800"),
+        ),
+        &out,
+        &[],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+/// A point with an impossible parameter (a negative column) fails with
+/// its error; the other points run and are in the results.
+#[test]
+fn a_failing_point_is_reported_and_the_others_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let body = SIX.replace("column_height_um = 500\n", "").replace(
+        "[sweep]\nsurface_energy = [0.0, 0.5, 1.0]\nrolling = [0.05, 0.2]",
+        "[sweep]\nsurface_energy = [0.5]\nrolling = [0.1]\ncolumn_height_um = [450, -5, 500]",
+    );
+    let study = write(dir.path(), "three.toml", &body);
+    let out = dir.path().join("out");
+    let o = sweep(&study, &out, &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("2 of 3 tasks done"), "{t}");
+    assert!(t.contains("1 failed"), "{t}");
+    assert!(
+        t.contains("column_height_um = -5") && t.contains("--column-height-um -5: must be > 0"),
+        "{t}"
+    );
+    let rows = results(&out);
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    let summary = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    assert_eq!(
+        summary.lines().count(),
+        4,
+        "a row per point, n = 0 for the failed one"
+    );
+    assert!(
+        summary
+            .lines()
+            .any(|l| l.contains(",-5,") && l.contains(",0,NaN")),
+        "{summary}"
+    );
+}
+
+/// Bad study files exit 2 naming the file and the key, and write nothing.
+#[test]
+fn bad_study_files_are_refused_before_anything_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    for (i, (from, to, expect)) in [
+        (
+            "column_height_um = 500",
+            "column_height = 500",
+            "column-height",
+        ),
+        ("\"particles_on_platform\"", "\"packing\"", "packing"),
+        ("seeds = 1", "seeds = 0", "seeds"),
+        ("[0.0, 0.5, 1.0]", "[]", "sweep.surface_energy"),
+        ("column_height_um = 500", "seed = 3", "seed"),
+        ("x = \"surface_energy\"", "x = \"layer_um\"", "layer_um"),
+        ("[0.0, 0.5, 1.0]", "[\"lots\"]", "surface-energy"),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let study = write(dir.path(), &format!("bad{i}.toml"), &SIX.replace(from, to));
+        let out = dir.path().join(format!("out{i}"));
+        let o = sweep(&study, &out, &[]);
+        assert_eq!(o.status.code(), Some(2), "{to}: {}", text(&o));
+        let t = text(&o);
+        assert!(
+            t.contains(&format!("bad{i}.toml")) && t.contains(expect),
+            "{to}: {t}"
+        );
+        assert!(!out.exists(), "{to}: wrote {}", out.display());
+    }
+}
+
+/// The studies shipped in config/studies/ are valid and have the sizes
+/// their comments give.
+#[test]
+fn the_shipped_studies_are_valid() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/studies");
+    for (file, tasks) in [
+        ("layer-thickness-reduced.toml", 32),
+        ("velocity-reduced.toml", 32),
+        ("layer-thickness.toml", 140),
+        ("velocity.toml", 120),
+    ] {
+        let s = recoater::study::Study::load(&dir.join(file))
+            .unwrap_or_else(|f| panic!("{}", f.message));
+        assert_eq!(s.tasks().unwrap().len(), tasks, "{file}");
+    }
+}
