@@ -549,12 +549,27 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_three_sieve_ranges_parse_and_others_are_refused() {
+    fn sieve_ranges_parse_and_nonsense_is_refused() {
         assert_eq!(parse_powder("15-45").unwrap(), SizeSpec::MEDIUM);
         assert_eq!(parse_powder("0-25").unwrap(), SizeSpec::FINE);
         assert_eq!(parse_powder("coarse").unwrap(), SizeSpec::COARSE);
-        let e = parse_powder("10-20").unwrap_err();
-        assert_eq!(e.code, 2);
-        assert!(e.message.contains("--powder"), "{}", e.message);
+        // Any other range: its midpoint as the mean.
+        assert_eq!(
+            parse_powder("10-20").unwrap(),
+            SizeSpec::Sieve {
+                min_um: 10.0,
+                max_um: 20.0,
+                mean_um: 15.0
+            }
+        );
+        for bad in ["20-10", "fine-ish"] {
+            let e = parse_powder(bad).unwrap_err();
+            assert_eq!(e.code, 2);
+            assert!(
+                e.message.contains("--powder") && e.message.contains(bad),
+                "{}",
+                e.message
+            );
+        }
     }
 }
