@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 use sim_hal::dem::{
-    ParamError, Progress, RecoatParams, RecoatResult, ReposeParams, SizeSpec, StageTimes,
-    run_recoat, run_repose,
+    ParamError, Progress, RecoatParams, RecoatResult, ReposeParams, ReposeResult, SizeSpec,
+    StageTimes, run_recoat, run_repose,
 };
 
 /// A command failure: exit code and message.
@@ -405,6 +405,39 @@ impl ProgressLine {
     }
 }
 
+fn recoat_report(r: &RecoatResult) -> RecoatReport<'_> {
+    let m = &r.metrics;
+    RecoatReport {
+        packing_fraction_mean: m.packing_fraction_mean,
+        packing_fraction_std: m.packing_fraction_std,
+        roughness_um: m.roughness_um,
+        fx_mean_n_per_m: m.fx_mean_n_per_m,
+        fx_rms_n_per_m: m.fx_rms_n_per_m,
+        fz_mean_n_per_m: m.fz_mean_n_per_m,
+        fz_rms_n_per_m: m.fz_rms_n_per_m,
+        particles: m.particles,
+        steps: m.steps,
+        wall_time_s: m.wall_time_s,
+        stage_times: m.stage_times,
+        packing_bins: &r.packing_bins,
+        params: &r.params,
+    }
+}
+
+fn repose_report(r: &ReposeResult) -> ReposeReport<'_> {
+    ReposeReport {
+        angle_deg: r.angle_deg,
+        left_deg: r.left_deg,
+        right_deg: r.right_deg,
+        height_um: r.height_um,
+        particles: r.particles,
+        particles_on_platform: r.particles_on_platform,
+        steps: r.steps,
+        wall_time_s: r.wall_time_s,
+        params: &r.params,
+    }
+}
+
 /// Runs a recoat or repose scenario without output files or progress line
 /// and returns its scalar metrics by name (what `metrics.json` holds
 /// beside the parameters, the packing profile and the stage times): the
@@ -417,37 +450,10 @@ pub fn scenario_metrics(
 ) -> Result<serde_json::Map<String, serde_json::Value>, Failure> {
     let value = match cmd {
         DemCmd::Recoat(a) => {
-            let r = run_recoat(&a.params()?, |_| {})?;
-            let m = &r.metrics;
-            serde_json::to_value(RecoatReport {
-                packing_fraction_mean: m.packing_fraction_mean,
-                packing_fraction_std: m.packing_fraction_std,
-                roughness_um: m.roughness_um,
-                fx_mean_n_per_m: m.fx_mean_n_per_m,
-                fx_rms_n_per_m: m.fx_rms_n_per_m,
-                fz_mean_n_per_m: m.fz_mean_n_per_m,
-                fz_rms_n_per_m: m.fz_rms_n_per_m,
-                particles: m.particles,
-                steps: m.steps,
-                wall_time_s: m.wall_time_s,
-                stage_times: m.stage_times,
-                packing_bins: &r.packing_bins,
-                params: &r.params,
-            })
+            serde_json::to_value(recoat_report(&run_recoat(&a.params()?, |_| {})?))
         }
         DemCmd::Repose(a) => {
-            let r = run_repose(&a.params()?, |_| {})?;
-            serde_json::to_value(ReposeReport {
-                angle_deg: r.angle_deg,
-                left_deg: r.left_deg,
-                right_deg: r.right_deg,
-                height_um: r.height_um,
-                particles: r.particles,
-                particles_on_platform: r.particles_on_platform,
-                steps: r.steps,
-                wall_time_s: r.wall_time_s,
-                params: &r.params,
-            })
+            serde_json::to_value(repose_report(&run_repose(&a.params()?, |_| {})?))
         }
         DemCmd::Sweep(_) | DemCmd::SweepTask(_) => {
             return Err(bad("a study runs recoat or repose scenarios only"));
@@ -478,21 +484,7 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
             let r = run_recoat(&p, |pr| line.update(pr))?;
             line.finish();
             let m = &r.metrics;
-            let report = RecoatReport {
-                packing_fraction_mean: m.packing_fraction_mean,
-                packing_fraction_std: m.packing_fraction_std,
-                roughness_um: m.roughness_um,
-                fx_mean_n_per_m: m.fx_mean_n_per_m,
-                fx_rms_n_per_m: m.fx_rms_n_per_m,
-                fz_mean_n_per_m: m.fz_mean_n_per_m,
-                fz_rms_n_per_m: m.fz_rms_n_per_m,
-                particles: m.particles,
-                steps: m.steps,
-                wall_time_s: m.wall_time_s,
-                stage_times: m.stage_times,
-                packing_bins: &r.packing_bins,
-                params: &r.params,
-            };
+            let report = recoat_report(&r);
             let out = &a.common.out;
             create_dir(out)?;
             write_atomic(&out.join("forces.csv"), &forces_csv(&r))?;
@@ -516,17 +508,7 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
             let mut line = ProgressLine::new();
             let r = run_repose(&p, |pr| line.update(pr))?;
             line.finish();
-            let report = ReposeReport {
-                angle_deg: r.angle_deg,
-                left_deg: r.left_deg,
-                right_deg: r.right_deg,
-                height_um: r.height_um,
-                particles: r.particles,
-                particles_on_platform: r.particles_on_platform,
-                steps: r.steps,
-                wall_time_s: r.wall_time_s,
-                params: &r.params,
-            };
+            let report = repose_report(&r);
             let out = &a.common.out;
             create_dir(out)?;
             let json = serde_json::to_vec_pretty(&report).expect("reports serialize");

@@ -123,6 +123,39 @@ fn timed(t: &Truth, seed: u64) -> (Analysis, f64) {
     (a, start.elapsed().as_secs_f64())
 }
 
+/// A confusable pair's row: `h` hidden in the datasets `make(noise, seed)`
+/// gives, which should be `ambiguous` between `pair` and never a
+/// confident wrong answer.
+fn confusable_row(
+    h: Hidden,
+    pair: [&str; 2],
+    how: &str,
+    noises: [f64; 2],
+    seeds: u64,
+    seed0: u64,
+    make: impl Fn(f64, u64) -> Truth,
+) {
+    let (mut amb, mut wrong, mut n) = (0, 0, 0);
+    for (ni, noise) in noises.into_iter().enumerate() {
+        for s in 0..seeds {
+            let (a, _) = timed(&make(noise, s), seed0 + 100 * ni as u64 + s);
+            n += 1;
+            if a.verdict == Verdict::Ambiguous
+                && pair.iter().all(|p| a.ambiguous_between.contains(p))
+            {
+                amb += 1;
+            }
+            if a.verdict == Verdict::Accepted && a.accepted.iter().any(|x| x.effect != h.name()) {
+                wrong += 1;
+            }
+        }
+    }
+    println!(
+        "| {} hidden, {how} (expect ambiguous) | {n} | ambiguous {amb}/{n} | {wrong} | — | — | — |",
+        h.name()
+    );
+}
+
 #[test]
 #[ignore = "the full matrix takes minutes; see docs/discrepancy.md"]
 fn blind_matrix() {
@@ -195,46 +228,40 @@ fn blind_matrix() {
     // Confusable: hysteresis or creep hidden, sweeps without holds.
     for h in [Hidden::Hysteresis, Hidden::Creep] {
         let unit = recoater::discrepancy::synth::unit_residual(h, false);
-        let (mut amb, mut wrong, mut n) = (0, 0, 0);
-        for (ni, noise) in POSITIONER_NOISE_UM.into_iter().enumerate() {
-            for s in 0..seeds {
+        confusable_row(
+            h,
+            ["hysteresis", "creep"],
+            "no holds",
+            POSITIONER_NOISE_UM,
+            seeds,
+            7000,
+            |noise, _| {
                 let mut t = Truth::base(true, noise);
                 if let Truth::Positioner(p) = &mut t {
                     p.holds = false;
                 }
                 t.hide(h, 10.0 * noise / unit);
-                let (a, _) = timed(&t, 7000 + 100 * ni as u64 + s);
-                n += 1;
-                if a.verdict == Verdict::Ambiguous
-                    && a.ambiguous_between.contains(&"hysteresis")
-                    && a.ambiguous_between.contains(&"creep")
-                {
-                    amb += 1;
-                }
-                if a.verdict == Verdict::Accepted && a.accepted.iter().any(|x| x.effect != h.name())
-                {
-                    wrong += 1;
-                }
-            }
-        }
-        println!(
-            "| {} hidden, no holds (expect ambiguous) | {n} | ambiguous {amb}/{n} | {wrong} | — | — | — |",
-            h.name()
+                t
+            },
         );
     }
     // Confusable: zero drift or a creep-like load hidden, creep tests
     // without zero checks. Large: 0.01 µV/s of drift or its equal in creep
     // under the 0.49 N of the test's weight.
     for h in [Hidden::ZeroDrift, Hidden::LoadCreep] {
-        let (mut amb, mut wrong, mut n) = (0, 0, 0);
-        for (ni, noise) in FORCE_NOISE_UV.into_iter().enumerate() {
-            for s in 0..seeds {
+        confusable_row(
+            h,
+            ["zero_drift", "load_creep"],
+            "creep tests without zero checks",
+            FORCE_NOISE_UV,
+            seeds,
+            8000,
+            |noise, s| {
                 let mut t = Truth::base(false, noise);
                 if let Truth::Force(f) = &mut t {
                     f.protocol = ForceProtocol::CreepTest;
                 }
-                let jitter = 0.9 + 0.2 * ((s * 7919 % 101) as f64 / 100.0);
-                let drift = 0.01 * jitter;
+                let drift = 0.01 * (0.9 + 0.2 * ((s * 7919 % 101) as f64 / 100.0));
                 t.hide(
                     h,
                     if h == Hidden::ZeroDrift {
@@ -243,23 +270,8 @@ fn blind_matrix() {
                         drift / 0.49
                     },
                 );
-                let (a, _) = timed(&t, 8000 + 100 * ni as u64 + s);
-                n += 1;
-                if a.verdict == Verdict::Ambiguous
-                    && a.ambiguous_between.contains(&"zero_drift")
-                    && a.ambiguous_between.contains(&"load_creep")
-                {
-                    amb += 1;
-                }
-                if a.verdict == Verdict::Accepted && a.accepted.iter().any(|x| x.effect != h.name())
-                {
-                    wrong += 1;
-                }
-            }
-        }
-        println!(
-            "| {} hidden, creep tests without zero checks (expect ambiguous) | {n} | ambiguous {amb}/{n} | {wrong} | — | — | — |",
-            h.name()
+                t
+            },
         );
     }
     for pair in [

@@ -252,16 +252,20 @@ fn an_interrupted_study_resumes_and_a_changed_one_is_refused() {
     assert!(o.status.success(), "{}", text(&o));
 }
 
+/// Three points, the second impossible (a negative column).
+fn three_one_failing() -> String {
+    SIX.replace("column_height_um = 500\n", "").replace(
+        "[sweep]\nsurface_energy = [0.0, 0.5, 1.0]\nrolling = [0.05, 0.2]",
+        "[sweep]\nsurface_energy = [0.5]\nrolling = [0.1]\ncolumn_height_um = [450, -5, 500]",
+    )
+}
+
 /// A point with an impossible parameter (a negative column) fails with
 /// its error; the other points run and are in the results.
 #[test]
 fn a_failing_point_is_reported_and_the_others_run() {
     let dir = tempfile::tempdir().unwrap();
-    let body = SIX.replace("column_height_um = 500\n", "").replace(
-        "[sweep]\nsurface_energy = [0.0, 0.5, 1.0]\nrolling = [0.05, 0.2]",
-        "[sweep]\nsurface_energy = [0.5]\nrolling = [0.1]\ncolumn_height_um = [450, -5, 500]",
-    );
-    let study = write(dir.path(), "three.toml", &body);
+    let study = write(dir.path(), "three.toml", &three_one_failing());
     let out = dir.path().join("out");
     let o = sweep(&study, &out, &[]);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
@@ -336,4 +340,33 @@ fn the_shipped_studies_are_valid() {
             .unwrap_or_else(|f| panic!("{}", f.message));
         assert_eq!(s.tasks().unwrap().len(), tasks, "{file}");
     }
+}
+
+/// On Slurm, a failing point is reported with its Slurm state and the tail
+/// of its log, the others finish, and a rerun submits the failed task
+/// alone.
+#[test]
+fn a_failing_point_on_slurm_is_reported_and_resubmitted_alone() {
+    if !slurm_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let study = write(dir.path(), "three.toml", &three_one_failing());
+    let out = dir.path().join("out");
+    let o = sweep(&study, &out, &["--executor", "slurm"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let t = text(&o);
+    assert!(
+        t.contains("2 of 3 tasks done") && t.contains("1 failed"),
+        "{t}"
+    );
+    assert!(t.contains("--column-height-um -5: must be > 0"), "{t}");
+    // The array task's state and its log's last lines.
+    assert!(t.contains("1 task(s) ended without a result"), "{t}");
+    assert!(t.contains("task 1: ") && t.contains("log: "), "{t}");
+    let o = sweep(&study, &out, &["--executor", "slurm"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let jobs = std::fs::read_to_string(out.join("slurm/jobs.txt")).unwrap();
+    let arrays: Vec<&str> = jobs.lines().map(|l| l.split(' ').nth(1).unwrap()).collect();
+    assert_eq!(arrays, ["0-2", "1"], "{jobs}");
 }
