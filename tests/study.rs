@@ -86,15 +86,23 @@ fn results(out: &Path) -> Vec<String> {
 }
 
 fn slurm_available() -> bool {
+    // Up: idle, or busy with another test's jobs (the tests run at once).
     let up = Command::new("sinfo")
         .args(["-h", "-o", "%T"])
         .output()
-        .is_ok_and(|o| o.status.success() && String::from_utf8_lossy(&o.stdout).contains("idle"));
+        .is_ok_and(|o| {
+            let states = String::from_utf8_lossy(&o.stdout).to_string();
+            o.status.success()
+                && states.split_whitespace().any(|s| {
+                    ["idle", "mixed", "allocated", "completing"]
+                        .contains(&s.trim_end_matches(['*', '~', '#']))
+                })
+        });
     if !up {
         assert_ne!(
             std::env::var("RECOATER_TEST_SLURM").as_deref(),
             Ok("required"),
-            "no idle Slurm node: start one with `.ci/slurm-cluster.sh start`"
+            "no Slurm node up: start one with `.ci/slurm-cluster.sh start`"
         );
         eprintln!("skipped: no Slurm cluster here (`.ci/slurm-cluster.sh start` makes one)");
     }
