@@ -43,7 +43,8 @@ pub enum DemCmd {
     /// Spread one layer and measure it: writes `metrics.json` and
     /// `forces.csv` in `--out`.
     Recoat(RecoatArgs),
-    /// Angle of repose of a lifted column: writes `metrics.json` in `--out`.
+    /// Angle of repose of a lifted column: writes `metrics.json` and the
+    /// heap silhouette `profile.csv` in `--out`.
     Repose(ReposeArgs),
     /// A parameter study: every point of a study file (docs/studies.md),
     /// on this machine or on a Slurm cluster, into `--out`.
@@ -307,6 +308,7 @@ struct ReposeReport<'a> {
     angle_deg: f64,
     left_deg: f64,
     right_deg: f64,
+    base_angle_deg: f64,
     height_um: f64,
     particles: usize,
     particles_on_platform: usize,
@@ -429,6 +431,7 @@ fn repose_report(r: &ReposeResult) -> ReposeReport<'_> {
         angle_deg: r.angle_deg,
         left_deg: r.left_deg,
         right_deg: r.right_deg,
+        base_angle_deg: r.base_angle_deg,
         height_um: r.height_um,
         particles: r.particles,
         particles_on_platform: r.particles_on_platform,
@@ -513,17 +516,29 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
             create_dir(out)?;
             let json = serde_json::to_vec_pretty(&report).expect("reports serialize");
             write_atomic(&out.join("metrics.json"), &json)?;
+            write_atomic(&out.join("profile.csv"), &profile_csv(&r))?;
             Ok(format!(
-                "angle of repose {:.1}° ({:.1}°, {:.1}°), {} of {} particles on the platform, {:.1} s",
+                "angle of repose {:.1}° ({:.1}°, {:.1}°), fixed-base {:.1}°, {} of {} particles on the platform, {:.1} s",
                 r.angle_deg,
                 r.left_deg,
                 r.right_deg,
+                r.base_angle_deg,
                 r.particles_on_platform,
                 r.particles,
                 r.wall_time_s
             ))
         }
     }
+}
+
+/// The heap's silhouette, `x_um,height_um`, one row per column of the
+/// height map across the platform.
+fn profile_csv(r: &ReposeResult) -> Vec<u8> {
+    let mut out = String::from("x_um,height_um\n");
+    for (x, h) in &r.profile {
+        out.push_str(&format!("{x:.2},{h:.2}\n"));
+    }
+    out.into_bytes()
 }
 
 #[cfg(test)]

@@ -144,4 +144,23 @@ fn repose_writes_the_angle() {
     let angle = m["angle_deg"].as_f64().unwrap();
     assert!(angle > 5.0 && angle < 80.0, "angle {angle}°");
     assert!(m["particles_on_platform"].as_u64().unwrap() > 50);
+    // The silhouette: x across the 400 µm platform, heights whose highest
+    // point over the half platform gives the fixed-base angle (within the
+    // 1 d_max smoothing of metrics.json's value: at most that angle, and
+    // not more than 15° above it).
+    let text = std::fs::read_to_string(out.join("profile.csv")).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("x_um,height_um"));
+    let rows: Vec<(f64, f64)> = lines
+        .map(|l| {
+            let (x, h) = l.split_once(',').unwrap();
+            (x.parse().unwrap(), h.parse().unwrap())
+        })
+        .collect();
+    assert!(rows.len() > 20);
+    assert!(rows.iter().all(|(x, h)| x.abs() <= 200.0 && *h >= 0.0));
+    let top = rows.iter().map(|r| r.1).fold(0.0, f64::max);
+    let raw = (top / 200.0).atan().to_degrees();
+    let base = m["base_angle_deg"].as_f64().unwrap();
+    assert!(base > 0.0 && base <= raw + 1e-6 && raw < base + 15.0, "{base}° {raw}°");
 }

@@ -227,6 +227,7 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
         plot_x,
         plot_labels: ("reading in the session", "combined signal, µV"),
         noise_sigma: None,
+        replicates: Vec::new(),
         physical_params: Vec::new(),
         conditional: Vec::new(),
     };

@@ -297,6 +297,12 @@ pub struct Problem {
     /// DEM spread; `y` and the columns are then in units of it, and the
     /// noise gate is a χ² test), None when the gate estimates it.
     pub noise_sigma: Option<Vec<f64>>,
+    /// Groups of replicate observations (one measured condition each).
+    /// With a known noise the χ² gate then tests each group's mean
+    /// residual: the scatter of replicates about their own mean is noise
+    /// whatever the model, and counting it only dilutes a shift of the
+    /// mean. Empty: every observation on its own.
+    pub replicates: Vec<Vec<usize>>,
     /// Physical parameters reported for effects that enter the fit as a
     /// scaled response: (effect, parameter, value, standard error).
     pub physical_params: Vec<(&'static str, &'static str, f64, f64)>,
@@ -449,7 +455,7 @@ pub struct Gate {
 /// distribution and destroys any order.
 fn gate(r: &[f64], p: &Problem, train: &[bool], rng: &mut StdRng) -> Gate {
     if p.noise_sigma.is_some() {
-        return chi2_gate(r, train);
+        return chi2_gate(r, train, &p.replicates);
     }
     let keep = |i: usize| train[i];
     let s_obs = smoothness(r, &p.sequences, &keep);
@@ -489,12 +495,24 @@ fn gate(r: &[f64], p: &Problem, train: &[bool], rng: &mut StdRng) -> Gate {
 
 /// The noise gate when every residual is in units of its known noise:
 /// structure when Σr² on the training rows exceeds the 99th percentile of
-/// χ² with that many degrees of freedom (Wilson–Hilferty).
-fn chi2_gate(r: &[f64], train: &[bool]) -> Gate {
+/// χ² with that many degrees of freedom (Wilson–Hilferty). With groups of
+/// replicates each training group counts once, as n·(mean residual)², one
+/// degree of freedom.
+fn chi2_gate(r: &[f64], train: &[bool], groups: &[Vec<usize>]) -> Gate {
     let rows: Vec<usize> = (0..r.len()).filter(|&i| train[i]).collect();
-    let k = rows.len().max(1) as f64;
-    let chi2: f64 = rows.iter().map(|&i| r[i] * r[i]).sum();
-    let q99 = k * (1.0 - 2.0 / (9.0 * k) + 2.326 * (2.0 / (9.0 * k)).sqrt()).powi(3);
+    let (k, chi2) = if groups.is_empty() {
+        (rows.len(), rows.iter().map(|&i| r[i] * r[i]).sum::<f64>())
+    } else {
+        let terms: Vec<f64> = groups
+            .iter()
+            .map(|g| g.iter().copied().filter(|&i| train[i]).collect::<Vec<_>>())
+            .filter(|g| !g.is_empty())
+            .map(|g| g.iter().map(|&i| r[i]).sum::<f64>().powi(2) / g.len() as f64)
+            .collect();
+        (terms.len(), terms.iter().sum())
+    };
+    let k = k.max(1) as f64;
+    let q99 = chi2_quantile(k, 2.326);
     // Upper tail of χ²_k at chi2, by the same approximation.
     let z = ((chi2 / k).cbrt() - (1.0 - 2.0 / (9.0 * k))) / (2.0 / (9.0 * k)).sqrt();
     let p_value = 0.5 * erfc(z / std::f64::consts::SQRT_2);
@@ -505,6 +523,13 @@ fn chi2_gate(r: &[f64], train: &[bool]) -> Gate {
         p_value,
         structure: chi2 > q99,
     }
+}
+
+/// Quantile of χ² with `k` degrees of freedom at the standard normal
+/// quantile `z` (Wilson–Hilferty): 2.326 for the 99th percentile, 1.645
+/// for the 95th.
+fn chi2_quantile(k: f64, z: f64) -> f64 {
+    k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3)
 }
 
 /// Complementary error function (Abramowitz–Stegun 7.1.26, |error| <

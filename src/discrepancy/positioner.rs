@@ -197,6 +197,7 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
         plot_x,
         plot_labels: ("DAQ voltage, V", "blade height, µm"),
         noise_sigma: None,
+        replicates: Vec::new(),
         physical_params: Vec::new(),
         conditional: Vec::new(),
     })

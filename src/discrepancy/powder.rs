@@ -57,9 +57,10 @@ pub const JOINT_GAMMA: [f64; 3] = [0.5, 1.0, 2.0];
 pub const JOINT_ROLLING: [f64; 3] = [0.05, 0.1, 0.2];
 
 /// Version of the measures kept in the cache of DEM results, beyond the
-/// DEM's own [`sim_hal::powder_dem::MODEL_VERSION`]: 2 measures a heap
-/// whose peak stays at a platform edge on its one flank.
-const MEASURES_VERSION: u32 = 2;
+/// DEM's own [`sim_hal::powder_dem::MODEL_VERSION`]: 2 measured a heap
+/// whose peak stays at a platform edge on its one flank, 3 takes the
+/// fixed-base angle of the heap (tan α = 2 H / D).
+const MEASURES_VERSION: u32 = 3;
 
 /// Size of the DEM runs behind a powder dataset (`"dem"` in dataset.json).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -283,7 +284,7 @@ fn simulate(c: &Condition, gamma: f64, mur: f64, seed: u64, budget: &DemBudget) 
         set_contact(&mut p.contact, gamma, mur);
         p.numerics.threads = 1;
         if let Ok(r) = run_repose(&p, |_| {}) {
-            out[0] = r.angle_deg;
+            out[0] = r.base_angle_deg;
         }
     } else {
         let mut p = RecoatParams {
@@ -392,6 +393,81 @@ fn run_all(jobs: &[(usize, f64, f64, u64)], conds: &[Condition], b: &DemBudget, 
             });
         }
     });
+}
+
+/// Measurement noise per metric, from the replicates.
+struct ReplicateNoise {
+    /// Pooled over every replicated condition; `None` without replicates.
+    pooled: [Option<f64>; 5],
+    /// A condition's own, where the conditions' scatters differ.
+    own: Vec<[Option<f64>; 5]>,
+}
+
+impl ReplicateNoise {
+    fn of(&self, cond: usize, m: Metric) -> f64 {
+        let i = m.index();
+        self.own[cond][i]
+            .or(self.pooled[i])
+            .unwrap_or(DEFAULT_NOISE[i])
+    }
+}
+
+/// Replicates are separate tests (a new heap, a new layer), so their
+/// scatter holds the realisation's spread as well as the instrument's, and
+/// that spread differs between conditions: a cohesive fine powder's heaps
+/// scatter far more than a free-flowing coarse one's. The scatter is
+/// pooled over the conditions of a metric unless Bartlett's test says the
+/// conditions' variances differ (p < 5 %); then each condition with at
+/// least 4 replicates has its own. An own variance s² from n replicates
+/// (ν = n − 1) is scaled by ν(ν − 1)/((ν − 2)(ν + 1)): the n residuals of
+/// the condition then add up to n in units of it on average (their scatter
+/// about the condition's mean contributes exactly ν, the mean's offset a
+/// t²_ν of mean ν/(ν − 2)), as they do with a known noise.
+fn replicate_noise(conds: &[Condition], obs: &[Obs]) -> ReplicateNoise {
+    let mut out = ReplicateNoise {
+        pooled: [None; 5],
+        own: vec![[None; 5]; conds.len()],
+    };
+    for m in Metric::ALL {
+        // (condition, ν, s²) of every replicated condition.
+        let groups: Vec<(usize, f64, f64)> = (0..conds.len())
+            .filter_map(|c| {
+                let v: Vec<f64> = obs
+                    .iter()
+                    .filter(|o| o.cond == c && o.metric == m)
+                    .map(|o| o.value)
+                    .collect();
+                (v.len() > 1).then(|| {
+                    let mu = v.iter().sum::<f64>() / v.len() as f64;
+                    let nu = (v.len() - 1) as f64;
+                    let ss: f64 = v.iter().map(|x| (x - mu).powi(2)).sum();
+                    (c, nu, (ss / nu).max(1e-18))
+                })
+            })
+            .collect();
+        let dof: f64 = groups.iter().map(|g| g.1).sum();
+        if dof < 2.0 {
+            continue;
+        }
+        let pooled = groups.iter().map(|g| g.1 * g.2).sum::<f64>() / dof;
+        out.pooled[m.index()] = Some(pooled.sqrt().max(1e-9));
+        let k = groups.len() as f64;
+        if groups.len() < 2 {
+            continue;
+        }
+        let t = (dof * pooled.ln() - groups.iter().map(|g| g.1 * g.2.ln()).sum::<f64>())
+            / (1.0
+                + (groups.iter().map(|g| 1.0 / g.1).sum::<f64>() - 1.0 / dof) / (3.0 * (k - 1.0)));
+        if t > super::chi2_quantile(k - 1.0, 1.645) {
+            for &(c, nu, var) in &groups {
+                if nu >= 3.0 {
+                    let scale = nu * (nu - 1.0) / ((nu - 2.0) * (nu + 1.0));
+                    out.own[c][m.index()] = Some((var * scale).sqrt().max(1e-9));
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Linear interpolation of `ys` over `xs` (ascending) at `x`, in ln x for
@@ -562,31 +638,8 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
         }
     }
     run_all(&jobs, &conds, budget, &cache);
-    // Noise per metric: pooled over replicated conditions, the defaults
-    // otherwise. Replicates are separate tests (a new heap, a new layer), so
-    // their scatter holds the realisation's spread as well as the
-    // instrument's.
-    let mut noise = DEFAULT_NOISE;
-    let mut replicated = [false; 5];
-    for m in Metric::ALL {
-        let (mut ss, mut dof) = (0.0, 0usize);
-        for c in 0..conds.len() {
-            let v: Vec<f64> = obs
-                .iter()
-                .filter(|o| o.cond == c && o.metric == m)
-                .map(|o| o.value)
-                .collect();
-            if v.len() > 1 {
-                let mu = v.iter().sum::<f64>() / v.len() as f64;
-                ss += v.iter().map(|x| (x - mu).powi(2)).sum::<f64>();
-                dof += v.len() - 1;
-            }
-        }
-        if dof >= 2 {
-            noise[m.index()] = (ss / dof as f64).sqrt().max(1e-9);
-            replicated[m.index()] = true;
-        }
-    }
+    let noise = replicate_noise(&conds, &obs);
+    let replicated: [bool; 5] = std::array::from_fn(|m| noise.pooled[m].is_some());
     let mean = |c: usize, g: f64, r: f64, m: Metric| -> (f64, f64) {
         let v: Vec<f64> = seeds
             .iter()
@@ -624,7 +677,16 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
         r: Vec<(f64, f64)>,
         j: Vec<(f64, f64)>,
         noise: f64,
+        /// Largest variance of the model's mean: the replicates' own
+        /// variance over the seeds where the metric is replicated (a
+        /// realisation's spread is part of what the replicates scatter by,
+        /// so the model's mean of n realisations cannot vary by more than
+        /// that over n, while a spread estimated from two seeds at each of
+        /// several grid values, and the largest of them taken, easily
+        /// does); unbounded otherwise.
+        cap: f64,
     }
+    let n_seeds = seeds.len() as f64;
     let raw: Vec<Raw> = obs
         .iter()
         .map(|o| Raw {
@@ -643,7 +705,12 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
                 .flat_map(|&g| JOINT_ROLLING.iter().map(move |&r| (g, r)))
                 .map(|(g, r)| mean(o.cond, g, r, o.metric))
                 .collect(),
-            noise: noise[o.metric.index()],
+            noise: noise.of(o.cond, o.metric),
+            cap: if replicated[o.metric.index()] {
+                noise.of(o.cond, o.metric).powi(2) / n_seeds
+            } else {
+                f64::INFINITY
+            },
         })
         .collect();
     let run_of: Vec<usize> = obs.iter().map(|o| o.cond).collect();
@@ -681,7 +748,7 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
     // at the base.
     let sigma0: Vec<f64> = raw
         .iter()
-        .map(|r| (r.noise.powi(2) + r.base.1).sqrt())
+        .map(|r| (r.noise.powi(2) + r.base.1.min(r.cap)).sqrt())
         .collect();
     let (y, resp_g, resp_r, resp_j) = scaled(&sigma0);
     let (pc, pr, pj) = (
@@ -703,7 +770,8 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
                 .max(interp(&gammas, &var(&r.g), pc.value))
                 .max(interp(&rollings, &var(&r.r), pr.value))
                 .max(interp2(&var(&r.j), pj.gamma, pj.rolling));
-            (r.noise.powi(2) + if spread.is_finite() { spread } else { r.base.1 }).sqrt()
+            let spread = if spread.is_finite() { spread } else { r.base.1 };
+            (r.noise.powi(2) + spread.min(r.cap)).sqrt()
         })
         .collect();
     let (y, resp_g, resp_r, resp_j) = scaled(&sigma);
@@ -800,6 +868,15 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
             "measured − DEM base, in units of the noise",
         ),
         noise_sigma: Some(sigma),
+        replicates: (0..conds.len())
+            .flat_map(|c| Metric::ALL.map(|m| (c, m)))
+            .map(|(c, m)| {
+                (0..obs.len())
+                    .filter(|&i| obs[i].cond == c && obs[i].metric == m)
+                    .collect::<Vec<usize>>()
+            })
+            .filter(|g| !g.is_empty())
+            .collect(),
         physical_params: vec![
             ("cohesion", "surface_energy_ratio", pc.value, pc.stderr),
             (

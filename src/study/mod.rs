@@ -98,6 +98,7 @@ impl Scenario {
                 "angle_deg",
                 "left_deg",
                 "right_deg",
+                "base_angle_deg",
                 "height_um",
                 "particles",
                 "particles_on_platform",

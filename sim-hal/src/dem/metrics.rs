@@ -159,6 +159,38 @@ pub fn height_map(
     (h, ny)
 }
 
+/// Fixed-base angle of a heap on a platform, degrees: the heap's height
+/// over half the platform length, tan α = 2 H / D, as for a cone on a
+/// fixed base whose powder runs off the edges. `profile` holds (x, height)
+/// pairs sorted by x, heights above the platform; the height is the
+/// highest point of the profile averaged over a window of `smooth_m`
+/// either side, so that one particle perched on the top does not set it.
+/// It uses the whole heap rather than the slope of its flanks, and
+/// scatters less between realisations of a small heap; on a small
+/// platform its value includes the layer of powder left on the whole
+/// platform, so it lies above the flank angle of a flat heap.
+pub fn fixed_base_angle_deg(profile: &[(f64, f64)], base_m: f64, smooth_m: f64) -> f64 {
+    if profile.is_empty() || base_m.is_nan() || base_m <= 0.0 {
+        return f64::NAN;
+    }
+    let mut peak = f64::NEG_INFINITY;
+    let mut lo = 0;
+    let mut hi = 0;
+    let mut sum = 0.0;
+    for &(x, _) in profile {
+        while hi < profile.len() && profile[hi].0 <= x + smooth_m {
+            sum += profile[hi].1;
+            hi += 1;
+        }
+        while profile[lo].0 < x - smooth_m {
+            sum -= profile[lo].1;
+            lo += 1;
+        }
+        peak = peak.max(sum / (hi - lo) as f64);
+    }
+    (2.0 * peak.max(0.0) / base_m).atan().to_degrees()
+}
+
 /// Angle of a heap from its surface profile, degrees: a least-squares
 /// line through each flank, from `edge_m` inside the platform edges up to
 /// 85 % of the peak height, averaged over both flanks. `profile` holds
@@ -240,6 +272,29 @@ mod tests {
             .collect();
         let (m, l, r) = heap_angle_deg(&prof, -1.0, 1.0, 0.05);
         assert!((m - 40.0).abs() < 0.5 && (l - r).abs() < 0.5, "{m} {l} {r}");
+    }
+
+    #[test]
+    fn fixed_base_angle_of_a_cone_and_a_perched_particle() {
+        // A triangle over the whole base at 40°: tan α = 2H/D exactly
+        // with no smoothing, and within 1° with a window of 2 % of the
+        // base either side (the peak is flattened by the average).
+        let prof: Vec<(f64, f64)> = (0..101)
+            .map(|k| {
+                let x = -1.0 + 0.02 * k as f64;
+                (x, (1.0 - x.abs()) * 40f64.to_radians().tan())
+            })
+            .collect();
+        assert!((fixed_base_angle_deg(&prof, 2.0, 0.0) - 40.0).abs() < 1e-9);
+        assert!((fixed_base_angle_deg(&prof, 2.0, 0.04) - 40.0).abs() < 1.0);
+        // One spike of twice the heap's height on one bin moves the
+        // smoothed angle by less than 3°, the raw one to 59°.
+        let mut spiky = prof.clone();
+        spiky[20].1 = 2.0 * 40f64.to_radians().tan();
+        assert!((fixed_base_angle_deg(&spiky, 2.0, 0.0) - 59.2).abs() < 0.1);
+        let s = fixed_base_angle_deg(&spiky, 2.0, 0.1);
+        assert!((s - 40.0).abs() < 3.0, "{s}");
+        assert!(fixed_base_angle_deg(&[], 2.0, 0.1).is_nan());
     }
 
     #[test]

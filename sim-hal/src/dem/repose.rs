@@ -117,6 +117,9 @@ pub struct ReposeResult {
     pub left_deg: f64,
     /// Right flank, degrees.
     pub right_deg: f64,
+    /// Fixed-base angle, tan α = 2 H / D over the platform, degrees
+    /// ([`metrics::fixed_base_angle_deg`], smoothed over ±1 d_max).
+    pub base_angle_deg: f64,
     /// Heap height, µm.
     pub height_um: f64,
     /// Particles simulated.
@@ -277,6 +280,7 @@ pub fn run_repose(
         })
         .collect();
     let (angle, a_l, a_r) = metrics::heap_angle_deg(&profile, -0.5 * l, 0.5 * l, dmax);
+    let base_angle = metrics::fixed_base_angle_deg(&profile, l, dmax);
     let height = profile.iter().map(|q| q.1).fold(0.0f64, f64::max);
     let on = (0..sim.len()).filter(|&i| sim.active()[i]).count();
     Ok(ReposeResult {
@@ -284,6 +288,7 @@ pub fn run_repose(
         angle_deg: angle,
         left_deg: a_l,
         right_deg: a_r,
+        base_angle_deg: base_angle,
         height_um: height * 1e6,
         particles: n,
         particles_on_platform: on,
