@@ -162,5 +162,8 @@ fn repose_writes_the_angle() {
     let top = rows.iter().map(|r| r.1).fold(0.0, f64::max);
     let raw = (top / 200.0).atan().to_degrees();
     let base = m["base_angle_deg"].as_f64().unwrap();
-    assert!(base > 0.0 && base <= raw + 1e-6 && raw < base + 15.0, "{base}° {raw}°");
+    assert!(
+        base > 0.0 && base <= raw + 1e-6 && raw < base + 15.0,
+        "{base}° {raw}°"
+    );
 }

@@ -228,6 +228,7 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
         plot_labels: ("reading in the session", "combined signal, µV"),
         noise_sigma: None,
         replicates: Vec::new(),
+        display: None,
         physical_params: Vec::new(),
         conditional: Vec::new(),
     };

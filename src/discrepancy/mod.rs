@@ -303,6 +303,9 @@ pub struct Problem {
     /// whatever the model, and counting it only dilutes a shift of the
     /// mean. Empty: every observation on its own.
     pub replicates: Vec<Vec<usize>>,
+    /// Observations in physical units for the plot, when `y` is scaled:
+    /// then every run is drawn, one column each.
+    pub display: Option<PlotUnits>,
     /// Physical parameters reported for effects that enter the fit as a
     /// scaled response: (effect, parameter, value, standard error).
     pub physical_params: Vec<(&'static str, &'static str, f64, f64)>,
@@ -321,6 +324,18 @@ impl Problem {
             .or_else(|| self.candidates.iter().find(|c| c.name == name))
             .expect("a candidate of the problem")
     }
+}
+
+/// How scaled observations read in physical units: observation i is
+/// `offset[i] + scale[i] · y[i]`, and so is a model's prediction.
+#[derive(Debug, Clone)]
+pub struct PlotUnits {
+    /// Value at y = 0 (the base model's prediction).
+    pub offset: Vec<f64>,
+    /// Physical units per unit of y.
+    pub scale: Vec<f64>,
+    /// Axis label of the physical value.
+    pub label: &'static str,
 }
 
 /// A least-squares fit.
@@ -1167,6 +1182,27 @@ pub fn read_inline(dir: &Path) -> Result<serde_json::Value, Failure> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_chi2_gate_counts_a_group_of_replicates_by_its_mean() {
+        // Two groups of four with unit scatter about their means, the
+        // second's mean shifted by 1.6. Row by row Σr² = 4 + 2·(2.6² +
+        // 0.6²) = 18.24 on 8 rows, under the 99th percentile of χ²_8
+        // (20.09); by group means 0 + 4·1.6² = 10.24 on 2, above that of
+        // χ²_2 (9.21).
+        let r = [1.0, -1.0, 1.0, -1.0, 2.6, 0.6, 2.6, 0.6];
+        let train = [true; 8];
+        let groups = vec![vec![0, 1, 2, 3], vec![4, 5, 6, 7]];
+        let rows = chi2_gate(&r, &train, &[]);
+        let grouped = chi2_gate(&r, &train, &groups);
+        assert!(!rows.structure, "{rows:?}");
+        assert!(grouped.structure, "{grouped:?}");
+        assert!((grouped.smoothness - 10.24 / 2.0).abs() < 1e-9);
+        // Held-out rows do not count.
+        let mut part = train;
+        part[4..].fill(false);
+        assert!(chi2_gate(&r, &part, &groups).smoothness.abs() < 1e-12);
+    }
 
     #[test]
     fn lstsq_recovers_a_line_with_its_standard_error() {

@@ -198,6 +198,7 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
         plot_labels: ("DAQ voltage, V", "blade height, µm"),
         noise_sigma: None,
         replicates: Vec::new(),
+        display: None,
         physical_params: Vec::new(),
         conditional: Vec::new(),
     })

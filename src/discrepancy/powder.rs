@@ -106,6 +106,15 @@ impl Metric {
     fn column(self) -> &'static str {
         HEADER[4 + self.index()]
     }
+    fn axis_label(self) -> &'static str {
+        match self {
+            Metric::Angle => "angle of repose, °",
+            Metric::Packing => "packing fraction",
+            Metric::Roughness => "roughness, µm",
+            Metric::Fx => "shear force, N/m",
+            Metric::Fz => "normal force, N/m",
+        }
+    }
 }
 
 /// A measured condition: a repose test of a powder, or a spread layer of a
@@ -867,6 +876,14 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
             "measured condition",
             "measured − DEM base, in units of the noise",
         ),
+        display: obs
+            .iter()
+            .all(|o| o.metric == obs[0].metric)
+            .then(|| super::PlotUnits {
+                offset: raw.iter().map(|r| r.base.0).collect(),
+                scale: sigma.clone(),
+                label: obs[0].metric.axis_label(),
+            }),
         noise_sigma: Some(sigma),
         replicates: (0..conds.len())
             .flat_map(|c| Metric::ALL.map(|m| (c, m)))
@@ -1005,4 +1022,53 @@ pub fn synthesize(
         dir.join("dataset.json"),
         serde_json::to_string_pretty(&d).map_err(std::io::Error::other)?,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn repose(powder: &str) -> Condition {
+        Condition {
+            repose: true,
+            powder: powder.into(),
+            layer_um: 0.0,
+            velocity_mm_s: 0.0,
+        }
+    }
+
+    /// Four replicates per condition around 20° with the given half spread
+    /// (±a, ±a/3: sample variance 20 a²/27).
+    fn angles(spreads: &[f64]) -> Vec<Obs> {
+        spreads
+            .iter()
+            .enumerate()
+            .flat_map(|(cond, &a)| {
+                [a, a / 3.0, -a / 3.0, -a].map(|d| Obs {
+                    cond,
+                    metric: Metric::Angle,
+                    value: 20.0 + d,
+                })
+            })
+            .collect()
+    }
+
+    #[test]
+    fn replicate_noise_is_pooled_unless_the_scatters_differ() {
+        let conds = [repose("45-106"), repose("25-63"), repose("15-45")];
+        let var = |a: f64| 20.0 * a * a / 27.0;
+        // Equal scatters: one pooled value, no condition of its own.
+        let n = replicate_noise(&conds, &angles(&[1.0, 1.0, 1.0]));
+        let pooled = n.pooled[Metric::Angle.index()].unwrap();
+        assert!((pooled - var(1.0).sqrt()).abs() < 1e-12);
+        assert!((n.of(2, Metric::Angle) - pooled).abs() < 1e-12);
+        // One condition scattering 8× as much: Bartlett's test rejects
+        // equal variances, and each condition has its own, times
+        // ν(ν − 1)/((ν − 2)(ν + 1)) = 1.5 for 4 replicates.
+        let n = replicate_noise(&conds, &angles(&[1.0, 1.0, 8.0]));
+        assert!((n.of(0, Metric::Angle) - (1.5 * var(1.0)).sqrt()).abs() < 1e-12);
+        assert!((n.of(2, Metric::Angle) - (1.5 * var(8.0)).sqrt()).abs() < 1e-12);
+        // Without replicates: the default.
+        assert_eq!(n.of(0, Metric::Packing), DEFAULT_NOISE[1]);
+    }
 }

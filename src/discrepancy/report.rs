@@ -7,7 +7,7 @@ use std::path::Path;
 
 use serde_json::{Map, Value, json};
 
-use super::{Analysis, Dataset, Estimate, Problem, Verdict};
+use super::{Analysis, Dataset, Estimate, PlotUnits, Problem, Verdict};
 
 fn params_json(ps: &[(&'static str, Estimate)]) -> Value {
     let mut m = Map::new();
@@ -184,6 +184,139 @@ pub fn plot(
     draw().map_err(|e| format!("{}: {e}", out.display()))
 }
 
+/// Draws every run as a column in physical units: the measured replicates
+/// (spread a little sideways), the base model's and the final model's
+/// predictions as bars (top), and the residuals in units of the noise
+/// (bottom). Held-out runs are named so on the axis.
+///
+/// # Errors
+/// A message when no font is found or the SVG cannot be written.
+pub fn plot_runs(p: &Problem, a: &Analysis, disp: &PlotUnits, out: &Path) -> Result<(), String> {
+    use plotters::prelude::*;
+    crate::plot::register_font()?;
+    let n = p.y.len();
+    let phys = |i: usize, v: f64| disp.offset[i] + disp.scale[i] * v;
+    let meas: Vec<f64> = (0..n).map(|i| phys(i, p.y[i])).collect();
+    let before: Vec<f64> = (0..n)
+        .map(|i| phys(i, p.y[i] - a.resid_before[i]))
+        .collect();
+    let after: Vec<f64> = (0..n).map(|i| phys(i, p.y[i] - a.resid_after[i])).collect();
+    // Position of each observation in its run's column.
+    let mut slot = vec![0usize; n];
+    let mut count = vec![0usize; p.runs.len()];
+    for i in 0..n {
+        slot[i] = count[p.run_of[i]];
+        count[p.run_of[i]] += 1;
+    }
+    let x_of = |i: usize| {
+        let k = count[p.run_of[i]].max(1) as f64;
+        p.run_of[i] as f64 + 0.3 * ((slot[i] as f64 + 0.5) / k - 0.5)
+    };
+    let span = |v: &[&[f64]]| {
+        let (lo, hi) = v
+            .iter()
+            .flat_map(|s| s.iter())
+            .copied()
+            .filter(|x| x.is_finite())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
+                (l.min(x), h.max(x))
+            });
+        let pad = ((hi - lo) * 0.08).max(1e-9);
+        (lo - pad)..(hi + pad)
+    };
+    let names: Vec<String> = p
+        .runs
+        .iter()
+        .enumerate()
+        .map(|(k, r)| {
+            if a.heldout_runs.contains(&k) {
+                format!("{r} (held out)")
+            } else {
+                r.clone()
+            }
+        })
+        .collect();
+    let xr = -0.5..(p.runs.len() as f64 - 0.5);
+    let label_x = |x: &f64| {
+        let k = x.round();
+        if (x - k).abs() < 1e-6 && k >= 0.0 {
+            names.get(k as usize).cloned().unwrap_or_default()
+        } else {
+            String::new()
+        }
+    };
+    let orange = RGBColor(230, 120, 20);
+    let blue = RGBColor(30, 90, 200);
+    let root = SVGBackend::new(out, (900, 800)).into_drawing_area();
+    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+        root.fill(&WHITE)?;
+        let (top, bottom) = root.split_vertically(480);
+        let mut c = ChartBuilder::on(&top)
+            .caption("Measured and modelled, every condition", ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(xr.clone(), span(&[&meas, &before, &after]))?;
+        c.configure_mesh()
+            .disable_x_mesh()
+            .x_labels(p.runs.len() * 2 + 1)
+            .x_label_formatter(&label_x)
+            .y_desc(disp.label)
+            .draw()?;
+        // One bar per run and model: its observations share the prediction.
+        let bars = |vals: &[f64]| -> Vec<(f64, f64)> {
+            (0..p.runs.len())
+                .filter_map(|k| {
+                    let i = (0..n).find(|&i| p.run_of[i] == k)?;
+                    Some((k as f64, vals[i]))
+                })
+                .collect()
+        };
+        c.draw_series(bars(&before).into_iter().map(|(x, y)| {
+            PathElement::new(vec![(x - 0.3, y), (x + 0.3, y)], orange.stroke_width(3))
+        }))?
+        .label("base model")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], orange.stroke_width(3)));
+        c.draw_series(bars(&after).into_iter().map(|(x, y)| {
+            PathElement::new(vec![(x - 0.3, y), (x + 0.3, y)], blue.stroke_width(3))
+        }))?
+        .label("with the effects added")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], blue.stroke_width(3)));
+        c.draw_series((0..n).map(|i| Circle::new((x_of(i), meas[i]), 4, BLACK.filled())))?
+            .label("measured")
+            .legend(|(x, y)| Circle::new((x, y), 4, BLACK.filled()));
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperLeft)
+            .label_font(("sans-serif", 15))
+            .draw()?;
+        let mut r = ChartBuilder::on(&bottom)
+            .caption(
+                format!("residual (measured − model), {}", p.unit),
+                ("sans-serif", 16),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(xr.clone(), span(&[&a.resid_before, &a.resid_after]))?;
+        r.configure_mesh()
+            .disable_x_mesh()
+            .x_labels(p.runs.len() * 2 + 1)
+            .x_label_formatter(&label_x)
+            .draw()?;
+        r.draw_series(
+            (0..n).map(|i| Circle::new((x_of(i) - 0.04, a.resid_before[i]), 3, orange.filled())),
+        )?;
+        r.draw_series(
+            (0..n).map(|i| Circle::new((x_of(i) + 0.04, a.resid_after[i]), 3, blue.filled())),
+        )?;
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| format!("{}: {e}", out.display()))
+}
+
 fn fmt_params(ps: &[(&'static str, Estimate)]) -> String {
     ps.iter()
         .map(|(n, e)| format!("`{n}` = {:.4} ± {:.4}", e.value, e.stderr))
@@ -346,17 +479,22 @@ pub fn write(d: &Dataset, p: &Problem, a: &Analysis, out: &Path) -> Result<(), S
     let j = out.join("report.json");
     let text = serde_json::to_string_pretty(&json(p, a)).map_err(|e| e.to_string())?;
     std::fs::write(&j, text + "\n").map_err(|e| io(&j, e))?;
-    let (what, idx) = plot_group(p, a);
-    let plot_what = format!(
-        "Held-out {what}: measured, base model and model with the effects added (top); residuals (bottom, orange before, blue after)"
-    );
-    plot(
-        p,
-        a,
-        &format!("Held-out {what}"),
-        &idx,
-        &out.join("fit.svg"),
-    )?;
+    let plot_what = if let Some(disp) = &p.display {
+        plot_runs(p, a, disp, &out.join("fit.svg"))?;
+        "Every measured condition, held-out ones marked: measured, base model and model with the effects added (top); residuals (bottom, orange before, blue after)".to_string()
+    } else {
+        let (what, idx) = plot_group(p, a);
+        plot(
+            p,
+            a,
+            &format!("Held-out {what}"),
+            &idx,
+            &out.join("fit.svg"),
+        )?;
+        format!(
+            "Held-out {what}: measured, base model and model with the effects added (top); residuals (bottom, orange before, blue after)"
+        )
+    };
     let m = out.join("report.md");
     std::fs::write(&m, markdown(d, p, a, "fit.svg", &plot_what)).map_err(|e| io(&m, e))?;
     Ok(())
