@@ -13,16 +13,13 @@ const VIEWER: &str = "viewer-token-0123456789";
 const OPERATOR: &str = "operator-token-9876543210";
 
 fn config_with_tokens(dir: &std::path::Path) -> std::path::PathBuf {
-    let base = std::fs::read_to_string(common::default_config()).unwrap();
-    let text = format!(
-        "{base}\n[[auth.tokens]]\nname = \"bench pc\"\nrole = \"viewer\"\nsha256 = \"{}\"\n\n\
-         [[auth.tokens]]\nname = \"operator\"\nrole = \"operator\"\nsha256 = \"{}\"\n",
-        recoater::auth::hash_token(VIEWER),
-        recoater::auth::hash_token(OPERATOR)
-    );
-    let p = dir.join("auth.toml");
-    std::fs::write(&p, text).unwrap();
-    p
+    common::config_with_tokens(
+        dir,
+        &[
+            ("bench pc", "viewer", VIEWER),
+            ("operator", "operator", OPERATOR),
+        ],
+    )
 }
 
 fn call(

@@ -18,14 +18,7 @@ use serde_json::Value;
 const TOKEN: &str = "dashboard-operator-token-42";
 
 fn config_with_token(dir: &Path) -> PathBuf {
-    let base = std::fs::read_to_string(common::default_config()).unwrap();
-    let text = format!(
-        "{base}\n[[auth.tokens]]\nname = \"dashboard test\"\nrole = \"operator\"\nsha256 = \"{}\"\n",
-        recoater::auth::hash_token(TOKEN)
-    );
-    let p = dir.join("auth.toml");
-    std::fs::write(&p, text).unwrap();
-    p
+    common::config_with_tokens(dir, &[("dashboard test", "operator", TOKEN)])
 }
 
 fn authed(d: &Daemon, path: &str) -> reqwest::blocking::Response {

@@ -17,6 +17,21 @@ pub fn default_config() -> PathBuf {
     root().join("config/default.toml")
 }
 
+/// Writes `dir/auth.toml`: the default configuration with API tokens
+/// (name, role, token; the file keeps their SHA-256) and returns its path.
+pub fn config_with_tokens(dir: &std::path::Path, tokens: &[(&str, &str, &str)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(default_config()).unwrap();
+    for (name, role, token) in tokens {
+        text.push_str(&format!(
+            "\n[[auth.tokens]]\nname = \"{name}\"\nrole = \"{role}\"\nsha256 = \"{}\"\n",
+            recoater::auth::hash_token(token)
+        ));
+    }
+    let p = dir.join("auth.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
 /// The DEM window cache the test daemons share (`serve --dem-cache`): a
 /// layer and velocity is simulated once per build directory, not once per
 /// test.
