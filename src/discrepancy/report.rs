@@ -78,6 +78,63 @@ fn plot_group(p: &Problem, a: &Analysis) -> (String, Vec<usize>) {
         .unwrap_or_default()
 }
 
+/// The finite values' range, padded by `pad` of its width on each side.
+fn span_of(v: &[&[f64]], pad: f64) -> std::ops::Range<f64> {
+    let (lo, hi) = v
+        .iter()
+        .flat_map(|s| s.iter())
+        .copied()
+        .filter(|x| x.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
+            (l.min(x), h.max(x))
+        });
+    let pad = ((hi - lo) * pad).max(1e-9);
+    (lo - pad)..(hi + pad)
+}
+
+type Chart<'a, 'b> = plotters::chart::ChartContext<
+    'a,
+    plotters::backend::SVGBackend<'b>,
+    plotters::coord::cartesian::Cartesian2d<
+        plotters::coord::types::RangedCoordf64,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
+type Area<'b> =
+    plotters::drawing::DrawingArea<plotters::backend::SVGBackend<'b>, plotters::coord::Shift>;
+
+/// The series' legend, upper left.
+fn legend<'a, 'b: 'a>(c: &mut Chart<'a, 'b>) -> Result<(), Box<dyn std::error::Error>> {
+    use plotters::prelude::*;
+    c.configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::UpperLeft)
+        .label_font(("sans-serif", 15))
+        .draw()?;
+    Ok(())
+}
+
+/// The residual panel's chart, residuals in `unit`.
+fn residual_chart<'a, 'b>(
+    area: &'a Area<'b>,
+    unit: &str,
+    xr: std::ops::Range<f64>,
+    yr: std::ops::Range<f64>,
+) -> Result<Chart<'a, 'b>, Box<dyn std::error::Error>> {
+    use plotters::prelude::*;
+    Ok(ChartBuilder::on(area)
+        .caption(
+            format!("residual (measured − model), {unit}"),
+            ("sans-serif", 16),
+        )
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(xr, yr)?)
+}
+
 /// Draws measured vs model before and after (top) and the residuals
 /// (bottom) of `idx`.
 ///
@@ -98,20 +155,7 @@ pub fn plot(
     let after: Vec<f64> = idx.iter().map(|&i| p.y[i] - a.resid_after[i]).collect();
     let rb: Vec<f64> = idx.iter().map(|&i| a.resid_before[i]).collect();
     let ra: Vec<f64> = idx.iter().map(|&i| a.resid_after[i]).collect();
-    let span = |v: &[&[f64]]| {
-        let lo = v
-            .iter()
-            .flat_map(|s| s.iter())
-            .copied()
-            .fold(f64::INFINITY, f64::min);
-        let hi = v
-            .iter()
-            .flat_map(|s| s.iter())
-            .copied()
-            .fold(f64::NEG_INFINITY, f64::max);
-        let pad = ((hi - lo) * 0.05).max(1e-9);
-        (lo - pad)..(hi + pad)
-    };
+    let span = |v: &[&[f64]]| span_of(v, 0.05);
     let xr = span(&[&xs]);
     // At most about 600 markers per series keeps the SVG small; the lines
     // use every sample.
@@ -150,21 +194,8 @@ pub fn plot(
         ))?
         .label("with the effects added")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(30, 90, 200)));
-        c.configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font(("sans-serif", 15))
-            .draw()?;
-        let mut r = ChartBuilder::on(&bottom)
-            .caption(
-                format!("residual (measured − model), {}", p.unit),
-                ("sans-serif", 16),
-            )
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(xr.clone(), span(&[&rb, &ra]))?;
+        legend(&mut c)?;
+        let mut r = residual_chart(&bottom, p.unit, xr.clone(), span(&[&rb, &ra]))?;
         r.configure_mesh().x_desc(p.plot_labels.0).draw()?;
         r.draw_series(
             xs.iter()
@@ -212,18 +243,7 @@ pub fn plot_runs(p: &Problem, a: &Analysis, disp: &PlotUnits, out: &Path) -> Res
         let k = count[p.run_of[i]].max(1) as f64;
         p.run_of[i] as f64 + 0.3 * ((slot[i] as f64 + 0.5) / k - 0.5)
     };
-    let span = |v: &[&[f64]]| {
-        let (lo, hi) = v
-            .iter()
-            .flat_map(|s| s.iter())
-            .copied()
-            .filter(|x| x.is_finite())
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
-                (l.min(x), h.max(x))
-            });
-        let pad = ((hi - lo) * 0.08).max(1e-9);
-        (lo - pad)..(hi + pad)
-    };
+    let span = |v: &[&[f64]]| span_of(v, 0.08);
     let names: Vec<String> = p
         .runs
         .iter()
@@ -285,21 +305,13 @@ pub fn plot_runs(p: &Problem, a: &Analysis, disp: &PlotUnits, out: &Path) -> Res
         c.draw_series((0..n).map(|i| Circle::new((x_of(i), meas[i]), 4, BLACK.filled())))?
             .label("measured")
             .legend(|(x, y)| Circle::new((x, y), 4, BLACK.filled()));
-        c.configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font(("sans-serif", 15))
-            .draw()?;
-        let mut r = ChartBuilder::on(&bottom)
-            .caption(
-                format!("residual (measured − model), {}", p.unit),
-                ("sans-serif", 16),
-            )
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(xr.clone(), span(&[&a.resid_before, &a.resid_after]))?;
+        legend(&mut c)?;
+        let mut r = residual_chart(
+            &bottom,
+            p.unit,
+            xr.clone(),
+            span(&[&a.resid_before, &a.resid_after]),
+        )?;
         r.configure_mesh()
             .disable_x_mesh()
             .x_labels(p.runs.len() * 2 + 1)
