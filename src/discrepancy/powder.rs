@@ -694,6 +694,8 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
         /// several grid values, and the largest of them taken, easily
         /// does); unbounded otherwise.
         cap: f64,
+        /// Replicates of the condition and metric (1 without replicates).
+        reps: f64,
     }
     let n_seeds = seeds.len() as f64;
     let raw: Vec<Raw> = obs
@@ -719,6 +721,13 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
                 noise.of(o.cond, o.metric).powi(2) / n_seeds
             } else {
                 f64::INFINITY
+            },
+            reps: if replicated[o.metric.index()] {
+                obs.iter()
+                    .filter(|q| q.cond == o.cond && q.metric == o.metric)
+                    .count() as f64
+            } else {
+                1.0
             },
         })
         .collect();
@@ -769,7 +778,7 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
     // seed than a free-flowing one, so the spread is the largest of the
     // base's and of each candidate's at its fitted value; every model is
     // then judged against the same noise.
-    let sigma: Vec<f64> = raw
+    let spread: Vec<f64> = raw
         .iter()
         .map(|r| {
             let var = |t: &[(f64, f64)]| t.iter().map(|m| m.1).collect::<Vec<f64>>();
@@ -780,13 +789,32 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
                 .max(interp(&rollings, &var(&r.r), pr.value))
                 .max(interp2(&var(&r.j), pj.gamma, pj.rolling));
             let spread = if spread.is_finite() { spread } else { r.base.1 };
-            (r.noise.powi(2) + spread.min(r.cap)).sqrt()
+            spread.min(r.cap)
         })
+        .collect();
+    let sigma: Vec<f64> = raw
+        .iter()
+        .zip(&spread)
+        .map(|(r, v)| (r.noise.powi(2) + v).sqrt())
         .collect();
     let (y, resp_g, resp_r, resp_j) = scaled(&sigma);
     let pc = profile(&gammas, &resp_g, &y, &train);
     let pr = profile(&rollings, &resp_r, &y, &train);
     let pj = joint_profile(&resp_j, &y, &train);
+    // The parameters' uncertainties: the model's error is one per
+    // condition, shared by its replicates, so each replicate carries it n
+    // times over (the condition's mean then has the variance s²/n + v);
+    // the fits above count it once per replicate, which keeps their power
+    // to tell the candidates apart but would make the intervals too narrow.
+    let sigma_u: Vec<f64> = raw
+        .iter()
+        .zip(&spread)
+        .map(|(r, v)| (r.noise.powi(2) + r.reps * v).sqrt())
+        .collect();
+    let (yu, resp_gu, resp_ru, resp_ju) = scaled(&sigma_u);
+    let stderr_c = profile(&gammas, &resp_gu, &yu, &train).stderr;
+    let stderr_r = profile(&rollings, &resp_ru, &yu, &train).stderr;
+    let stderr_j = joint_profile(&resp_ju, &yu, &train).stderr;
     let col = |xs: &[f64], resp: &[Vec<f64>], x: f64| -> Vec<f64> {
         resp.iter().map(|r| interp(xs, r, x)).collect()
     };
@@ -828,12 +856,12 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
         range: if pj.at_edge { (1.0, 0.0) } else { (0.3, 3.0) },
     };
     let joint_physical = vec![
-        ("cohesion", "surface_energy_ratio", pj.gamma, pj.stderr.0),
+        ("cohesion", "surface_energy_ratio", pj.gamma, stderr_j.0),
         (
             "rolling_resistance",
             "rolling_friction",
             pj.rolling,
-            pj.stderr.1,
+            stderr_j.1,
         ),
     ];
     let mut p = Problem {
@@ -895,13 +923,8 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
             .filter(|g| !g.is_empty())
             .collect(),
         physical_params: vec![
-            ("cohesion", "surface_energy_ratio", pc.value, pc.stderr),
-            (
-                "rolling_resistance",
-                "rolling_friction",
-                pr.value,
-                pr.stderr,
-            ),
+            ("cohesion", "surface_energy_ratio", pc.value, stderr_c),
+            ("rolling_resistance", "rolling_friction", pr.value, stderr_r),
         ],
         // With one effect in the model, the other's column takes the
         // prediction to the DEM at both, fitted jointly.
