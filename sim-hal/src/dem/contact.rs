@@ -366,7 +366,7 @@ impl ContactModel {
     /// interaction. `hist` is the contact's spring history: tangential
     /// displacement (0..3) and rolling displacement (3..6), m; it is reset
     /// when the surfaces separate.
-    #[inline]
+    #[inline(always)]
     pub fn interact(
         &self,
         inter: &Interaction,
