@@ -65,6 +65,8 @@ struct Accum {
     t: [f64; 3],
 }
 
+/// A pair force on a particle of a later chunk, added there in the second
+/// pass.
 #[derive(Debug, Clone, Copy)]
 struct Spill {
     j: u32,
@@ -98,8 +100,9 @@ pub struct Simulation {
     pair_hist_new: Vec<[f64; 6]>,
     old_offsets: Vec<u32>,
     old_neighbors: Vec<u32>,
-    spills: Vec<Vec<Spill>>,
-    spill_max_j: Vec<u32>,
+    /// `spills[k][t]`: forces that chunk `k` found on particles of chunk
+    /// `t` (> `k`), in the order they were found.
+    spills: Vec<Vec<Vec<Spill>>>,
     chunk_wall_force: Vec<Vec<[f64; 3]>>,
     chunk_disp2: Vec<f64>,
     dirty: bool,
@@ -159,7 +162,6 @@ impl Simulation {
             old_offsets: Vec::new(),
             old_neighbors: Vec::new(),
             spills: Vec::new(),
-            spill_max_j: Vec::new(),
             chunk_wall_force: Vec::new(),
             chunk_disp2: Vec::new(),
             dirty: true,
@@ -510,7 +512,6 @@ impl Simulation {
         let nw = self.walls.len();
         if self.spills.len() < chunks {
             self.spills.resize_with(chunks, Vec::new);
-            self.spill_max_j.resize(chunks, 0);
             self.chunk_wall_force.resize_with(chunks, Vec::new);
         }
         let dt = self.cfg.dt_s;
@@ -548,8 +549,7 @@ impl Simulation {
             acc: &'a mut [Accum],
             hist: &'a mut [[f64; 6]],
             whist: &'a mut [[f64; 6]],
-            spill: &'a mut Vec<Spill>,
-            max_j: &'a mut u32,
+            spill: &'a mut Vec<Vec<Spill>>,
             wforce: &'a mut Vec<[f64; 3]>,
         }
         let mut work: Vec<Work> = Vec::with_capacity(chunks);
@@ -558,7 +558,6 @@ impl Simulation {
             let mut hist = &mut self.pair_hist[..];
             let mut whist = &mut self.wall_hist[..];
             let mut spills = self.spills.iter_mut();
-            let mut maxj = self.spill_max_j.iter_mut();
             let mut wf = self.chunk_wall_force.iter_mut();
             for c in 0..chunks {
                 let lo = c * cl;
@@ -576,7 +575,6 @@ impl Simulation {
                     hist: h,
                     whist: wh,
                     spill: spills.next().expect("spill per chunk"),
-                    max_j: maxj.next().expect("max per chunk"),
                     wforce: wf.next().expect("wall force per chunk"),
                 });
             }
@@ -585,8 +583,8 @@ impl Simulation {
             let lo = w.lo;
             let hi = lo + w.acc.len();
             let base = offsets[lo] as usize;
-            w.spill.clear();
-            *w.max_j = 0;
+            w.spill.resize_with(chunks, Vec::new);
+            w.spill.iter_mut().for_each(Vec::clear);
             w.wforce.clear();
             w.wforce.resize(nw, [0.0; 3]);
             w.acc.iter_mut().for_each(|a| *a = Accum::default());
@@ -633,12 +631,11 @@ impl Simulation {
                         a.f = add(a.f, fj);
                         a.t = add(a.t, tj);
                     } else {
-                        w.spill.push(Spill {
+                        w.spill[j / cl].push(Spill {
                             j: j as u32,
                             f: fj,
                             t: tj,
                         });
-                        *w.max_j = (*w.max_j).max(j as u32);
                     }
                 }
                 for (wk, wall) in walls.iter().enumerate() {
@@ -692,7 +689,7 @@ impl Simulation {
         let chunks = n.div_ceil(cl);
         let dt = self.cfg.dt_s;
         let g = self.cfg.gravity_m_s2;
-        let (spills, max_j) = (&self.spills, &self.spill_max_j);
+        let spills = &self.spills;
         let (inv_mass, inv_inertia, ext, fixed, active) = (
             &self.inv_mass,
             &self.inv_inertia,
@@ -714,17 +711,14 @@ impl Simulation {
             let t = *t;
             let lo = t * cl;
             let hi = lo + a.len();
-            for k in 0..t.min(chunks) {
-                if (max_j[k] as usize) < lo {
-                    continue;
-                }
-                for s in &spills[k] {
-                    let j = s.j as usize;
-                    if j >= lo && j < hi {
-                        let e = &mut a[j - lo];
-                        e.f = add(e.f, s.f);
-                        e.t = add(e.t, s.t);
-                    }
+            // Chunk by chunk in order, each in the order found: the sums do
+            // not depend on how the chunks were scheduled.
+            for from in &spills[..t.min(chunks)] {
+                for s in &from[t] {
+                    debug_assert!((lo..hi).contains(&(s.j as usize)));
+                    let e = &mut a[s.j as usize - lo];
+                    e.f = add(e.f, s.f);
+                    e.t = add(e.t, s.t);
                 }
             }
             if !kick {

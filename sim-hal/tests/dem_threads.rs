@@ -1,0 +1,97 @@
+//! The DEM's results do not depend on the number of worker threads: a
+//! lattice of 4,096 cohesive particles pressed slightly into each other
+//! and numbered in random order, set moving in random directions (so that most pair forces cross chunk
+//! boundaries, from many chunks at once), released,
+//! gives the same positions, velocities and spins bit for bit on one, two
+//! and three threads.
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use sim_hal::dem::geometry::Wall;
+use sim_hal::dem::neighbors::Domain;
+use sim_hal::dem::scenario::{self, Numerics};
+use sim_hal::dem::system::PARALLEL_MIN_PARTICLES;
+use sim_hal::dem::{ContactParams, SizeSpec};
+
+type State = (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<[f64; 3]>, u64);
+
+const CELLS: [usize; 3] = [16, 4, 64];
+/// Lattice spacing, m: about the medium powder's median size.
+const SPACING: f64 = 34e-6;
+
+fn run(threads: usize) -> State {
+    let psd = SizeSpec::MEDIUM.fit();
+    let domain = Domain {
+        lo: [0.0, 0.0, -50e-6],
+        hi: [
+            CELLS[0] as f64 * SPACING,
+            CELLS[1] as f64 * SPACING,
+            2.0 * CELLS[2] as f64 * SPACING,
+        ],
+        periodic: [true, true, false],
+    };
+    let numerics = Numerics {
+        threads,
+        ..Numerics::default()
+    };
+    // The full model: friction and rolling springs with history, adhesion.
+    let mut sim =
+        scenario::powder_simulation(&ContactParams::default(), &numerics, &psd, 4430.0, domain);
+    sim.add_wall(Wall::floor(0.0));
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let mut sites: Vec<[usize; 3]> = (0..CELLS[0])
+        .flat_map(|i| (0..CELLS[1]).flat_map(move |j| (0..CELLS[2]).map(move |k| [i, j, k])))
+        .collect();
+    sites.shuffle(&mut rng);
+    for c in sites {
+        // Diameters 0.995–1.005 of the spacing: most neighbours overlap.
+        let r = 0.5 * SPACING * rng.random_range(0.995..1.005);
+        let p = [
+            (c[0] as f64 + 0.5) * SPACING,
+            (c[1] as f64 + 0.5) * SPACING,
+            (c[2] as f64 + 0.5) * SPACING,
+        ];
+        let i = sim.add_particle(p, r);
+        // Stirred: a few cm/s in random directions.
+        let v: [f64; 3] = std::array::from_fn(|_| rng.random_range(-0.05..0.05));
+        sim.set_velocity(i, v);
+    }
+    assert!(sim.len() >= PARALLEL_MIN_PARTICLES);
+    sim.run(1500);
+    (
+        sim.positions().to_vec(),
+        sim.velocities().to_vec(),
+        sim.angular_velocities().to_vec(),
+        sim.neighbor_builds(),
+    )
+}
+
+#[test]
+fn results_are_the_same_bit_for_bit_on_any_number_of_threads() {
+    let one = run(1);
+    assert!(
+        one.3 >= 2,
+        "the run rebuilt its neighbour list {} times",
+        one.3
+    );
+    // Spins come only from tangential forces: contacts did work.
+    assert!(one.2.iter().any(|w| w.iter().any(|c| c.abs() > 1.0)));
+    for threads in [2, 3] {
+        let other = run(threads);
+        let same = |a: &[[f64; 3]], b: &[[f64; 3]]| {
+            a.len() == b.len()
+                && a.iter()
+                    .zip(b)
+                    .all(|(x, y)| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()))
+        };
+        assert!(
+            same(&one.0, &other.0),
+            "positions differ on {threads} threads"
+        );
+        assert!(
+            same(&one.1, &other.1),
+            "velocities differ on {threads} threads"
+        );
+        assert!(same(&one.2, &other.2), "spins differ on {threads} threads");
+    }
+}
