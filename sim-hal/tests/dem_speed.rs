@@ -1,7 +1,8 @@
 //! A guard against gross slow-downs of the DEM step, far below what
-//! `benches/dem.rs` measures (about 4 × 10⁶ particle-steps/s per core on a
-//! loaded machine, docs/PERFORMANCE.md): only a regression by an order of
-//! magnitude or more fails it.
+//! `benches/dem.rs` measures (6–9 × 10⁶ particle-steps/s per core on the
+//! idle development machine, about 4 × 10⁶ on a loaded one,
+//! docs/PERFORMANCE.md): only a regression by an order of magnitude or
+//! more fails it.
 
 use std::time::Instant;
 
