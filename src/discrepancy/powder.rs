@@ -404,6 +404,26 @@ fn run_all(jobs: &[(usize, f64, f64, u64)], conds: &[Condition], b: &DemBudget, 
     });
 }
 
+/// The observations of each condition and metric (its replicates), in
+/// the order of the file.
+struct ReplicateGroups(Vec<Vec<usize>>);
+
+impl ReplicateGroups {
+    fn new(conds: usize, obs: &[Obs]) -> Self {
+        let mut g = vec![Vec::new(); conds * Metric::ALL.len()];
+        for (i, o) in obs.iter().enumerate() {
+            g[o.cond * Metric::ALL.len() + o.metric.index()].push(i);
+        }
+        Self(g)
+    }
+    fn conds(&self) -> usize {
+        self.0.len() / Metric::ALL.len()
+    }
+    fn of(&self, cond: usize, m: Metric) -> &[usize] {
+        &self.0[cond * Metric::ALL.len() + m.index()]
+    }
+}
+
 /// Measurement noise per metric, from the replicates.
 struct ReplicateNoise {
     /// Pooled over every replicated condition; `None` without replicates.
@@ -432,20 +452,17 @@ impl ReplicateNoise {
 /// the condition then add up to n in units of it on average (their scatter
 /// about the condition's mean contributes exactly ν, the mean's offset a
 /// t²_ν of mean ν/(ν − 2)), as they do with a known noise.
-fn replicate_noise(conds: &[Condition], obs: &[Obs]) -> ReplicateNoise {
+fn replicate_noise(reps: &ReplicateGroups, obs: &[Obs]) -> ReplicateNoise {
+    let conds = reps.conds();
     let mut out = ReplicateNoise {
         pooled: [None; 5],
-        own: vec![[None; 5]; conds.len()],
+        own: vec![[None; 5]; conds],
     };
     for m in Metric::ALL {
         // (condition, ν, s²) of every replicated condition.
-        let groups: Vec<(usize, f64, f64)> = (0..conds.len())
+        let groups: Vec<(usize, f64, f64)> = (0..conds)
             .filter_map(|c| {
-                let v: Vec<f64> = obs
-                    .iter()
-                    .filter(|o| o.cond == c && o.metric == m)
-                    .map(|o| o.value)
-                    .collect();
+                let v: Vec<f64> = reps.of(c, m).iter().map(|&i| obs[i].value).collect();
                 (v.len() > 1).then(|| {
                     let mu = v.iter().sum::<f64>() / v.len() as f64;
                     let nu = (v.len() - 1) as f64;
@@ -647,7 +664,8 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
         }
     }
     run_all(&jobs, &conds, budget, &cache);
-    let noise = replicate_noise(&conds, &obs);
+    let groups = ReplicateGroups::new(conds.len(), &obs);
+    let noise = replicate_noise(&groups, &obs);
     let replicated: [bool; 5] = std::array::from_fn(|m| noise.pooled[m].is_some());
     let mean = |c: usize, g: f64, r: f64, m: Metric| -> (f64, f64) {
         let v: Vec<f64> = seeds
@@ -723,9 +741,7 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
                 f64::INFINITY
             },
             reps: if replicated[o.metric.index()] {
-                obs.iter()
-                    .filter(|q| q.cond == o.cond && q.metric == o.metric)
-                    .count() as f64
+                groups.of(o.cond, o.metric).len() as f64
             } else {
                 1.0
             },
@@ -913,15 +929,7 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
                 label: obs[0].metric.axis_label(),
             }),
         noise_sigma: Some(sigma),
-        replicates: (0..conds.len())
-            .flat_map(|c| Metric::ALL.map(|m| (c, m)))
-            .map(|(c, m)| {
-                (0..obs.len())
-                    .filter(|&i| obs[i].cond == c && obs[i].metric == m)
-                    .collect::<Vec<usize>>()
-            })
-            .filter(|g| !g.is_empty())
-            .collect(),
+        replicates: groups.0.into_iter().filter(|g| !g.is_empty()).collect(),
         physical_params: vec![
             ("cohesion", "surface_energy_ratio", pc.value, stderr_c),
             ("rolling_resistance", "rolling_friction", pr.value, stderr_r),
@@ -1081,14 +1089,18 @@ mod tests {
         let conds = [repose("45-106"), repose("25-63"), repose("15-45")];
         let var = |a: f64| 20.0 * a * a / 27.0;
         // Equal scatters: one pooled value, no condition of its own.
-        let n = replicate_noise(&conds, &angles(&[1.0, 1.0, 1.0]));
+        let noise = |spreads: &[f64]| {
+            let obs = angles(spreads);
+            replicate_noise(&ReplicateGroups::new(conds.len(), &obs), &obs)
+        };
+        let n = noise(&[1.0, 1.0, 1.0]);
         let pooled = n.pooled[Metric::Angle.index()].unwrap();
         assert!((pooled - var(1.0).sqrt()).abs() < 1e-12);
         assert!((n.of(2, Metric::Angle) - pooled).abs() < 1e-12);
         // One condition scattering 8× as much: Bartlett's test rejects
         // equal variances, and each condition has its own, times
         // ν(ν − 1)/((ν − 2)(ν + 1)) = 1.5 for 4 replicates.
-        let n = replicate_noise(&conds, &angles(&[1.0, 1.0, 8.0]));
+        let n = noise(&[1.0, 1.0, 8.0]);
         assert!((n.of(0, Metric::Angle) - (1.5 * var(1.0)).sqrt()).abs() < 1e-12);
         assert!((n.of(2, Metric::Angle) - (1.5 * var(8.0)).sqrt()).abs() < 1e-12);
         // Without replicates: the default.

@@ -292,16 +292,19 @@ pub fn plot_runs(p: &Problem, a: &Analysis, disp: &PlotUnits, out: &Path) -> Res
                 })
                 .collect()
         };
-        c.draw_series(bars(&before).into_iter().map(|(x, y)| {
-            PathElement::new(vec![(x - 0.3, y), (x + 0.3, y)], orange.stroke_width(3))
-        }))?
-        .label("base model")
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], orange.stroke_width(3)));
-        c.draw_series(bars(&after).into_iter().map(|(x, y)| {
-            PathElement::new(vec![(x - 0.3, y), (x + 0.3, y)], blue.stroke_width(3))
-        }))?
-        .label("with the effects added")
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], blue.stroke_width(3)));
+        for (vals, colour, label) in [
+            (&before, orange, "base model"),
+            (&after, blue, "with the effects added"),
+        ] {
+            let style = colour.stroke_width(3);
+            c.draw_series(
+                bars(vals)
+                    .into_iter()
+                    .map(move |(x, y)| PathElement::new(vec![(x - 0.3, y), (x + 0.3, y)], style)),
+            )?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+        }
         c.draw_series((0..n).map(|i| Circle::new((x_of(i), meas[i]), 4, BLACK.filled())))?
             .label("measured")
             .legend(|(x, y)| Circle::new((x, y), 4, BLACK.filled()));
