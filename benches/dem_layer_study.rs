@@ -11,8 +11,8 @@
 use std::path::Path;
 use std::sync::Mutex;
 
+use dem::{RecoatParams, run_recoat};
 use plotters::prelude::*;
-use sim_hal::dem::{RecoatParams, run_recoat};
 
 const GAMMAS: [f64; 4] = [0.0, 0.25, 1.0, 4.0];
 const LAYERS_UM: [f64; 4] = [45.0, 90.0, 135.0, 180.0];

@@ -1,5 +1,5 @@
 //! `recoater dem`: runs the DEM spreading and angle-of-repose scenarios of
-//! `sim_hal::dem` from the command line and writes their results.
+//! `dem` from the command line and writes their results.
 //!
 //! Every flag defaults to the calibrated medium powder (15–45 µm, γ = γ0,
 //! μ = 0.5, μ_r = 0.1) at CI scale. Errors carry the exit code: 2 for a bad
@@ -9,11 +9,11 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use serde::Serialize;
-use sim_hal::dem::{
+use dem::{
     ParamError, Progress, RecoatParams, RecoatResult, ReposeParams, ReposeResult, SizeSpec,
     StageTimes, run_recoat, run_repose,
 };
+use serde::Serialize;
 
 /// A command failure: exit code and message.
 #[derive(Debug)]
@@ -275,7 +275,7 @@ impl ReposeArgs {
     }
 }
 
-fn set_contact(contact: &mut sim_hal::dem::ContactParams, c: &PowderArgs) {
+fn set_contact(contact: &mut dem::ContactParams, c: &PowderArgs) {
     contact.surface_energy_ratio = c.surface_energy;
     contact.wall_surface_energy_ratio = c.surface_energy;
     contact.rolling_friction = c.rolling;

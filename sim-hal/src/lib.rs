@@ -9,7 +9,6 @@
 #![warn(missing_docs)]
 
 pub mod daqmx_standin;
-pub mod dem;
 pub mod flexure;
 pub mod hysteresis;
 pub mod motion;

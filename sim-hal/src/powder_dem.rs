@@ -1,5 +1,5 @@
 //! Blade forces from the DEM for the simulated machine: a short window of
-//! the spreading run ([`crate::dem::run_recoat`]) for the pass's layer,
+//! the spreading run ([`dem::run_recoat`]) for the pass's layer,
 //! velocity and powder, run once or read from a cache, and its force
 //! statistics played onto the whole traverse.
 //!
@@ -26,7 +26,7 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::dem::{self, RecoatParams, RecoatResult, SizeSpec};
+use dem::{self, RecoatParams, RecoatResult, SizeSpec};
 
 /// Version of the DEM model and of the statistics drawn from it. It is part
 /// of every cache key: raise it whenever either changes.

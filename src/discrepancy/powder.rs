@@ -20,8 +20,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
+use dem::{RecoatParams, ReposeParams, SizeSpec, run_recoat, run_repose};
 use serde::{Deserialize, Serialize};
-use sim_hal::dem::{RecoatParams, ReposeParams, SizeSpec, run_recoat, run_repose};
 
 use super::{Conditional, Confusion, Effect, Kind, ParamSpec, Problem, Run};
 use crate::positioner::files::{FileError, err, next_record, open_csv};
@@ -318,7 +318,7 @@ fn simulate(c: &Condition, gamma: f64, mur: f64, seed: u64, budget: &DemBudget) 
     out
 }
 
-fn set_contact(c: &mut sim_hal::dem::ContactParams, gamma: f64, mur: f64) {
+fn set_contact(c: &mut dem::ContactParams, gamma: f64, mur: f64) {
     c.surface_energy_ratio = gamma;
     c.wall_surface_energy_ratio = gamma;
     c.rolling_friction = mur;

@@ -8,15 +8,15 @@
 //! periodic in x and y and settled, then tiled along x for the larger
 //! counts (so every size is the same settled bed).
 //!
-//! Run: `cargo bench -p recoater-sim-hal --bench dem`
+//! Run: `cargo bench -p recoater-dem --bench dem`
 
 use std::time::Instant;
 
+use dem::geometry::Wall;
+use dem::neighbors::Domain;
+use dem::scenario::{self, Numerics};
+use dem::{ContactParams, Simulation, SizeSpec, StageTimes};
 use rand::SeedableRng;
-use sim_hal::dem::geometry::Wall;
-use sim_hal::dem::neighbors::Domain;
-use sim_hal::dem::scenario::{self, Numerics};
-use sim_hal::dem::{ContactParams, Simulation, SizeSpec, StageTimes};
 
 const LX: f64 = 360e-6;
 const LY: f64 = 180e-6;

@@ -5,13 +5,13 @@
 
 use std::f64::consts::PI;
 
+use dem::contact::{self, ContactModel, ContactParams, NormalLaw};
+use dem::geometry::Wall;
+use dem::neighbors::Domain;
+use dem::psd::SizeSpec;
+use dem::scenario::{self, Numerics};
+use dem::{SimConfig, Simulation};
 use rand::SeedableRng;
-use sim_hal::dem::contact::{self, ContactModel, ContactParams, NormalLaw};
-use sim_hal::dem::geometry::Wall;
-use sim_hal::dem::neighbors::Domain;
-use sim_hal::dem::psd::SizeSpec;
-use sim_hal::dem::scenario::{self, Numerics};
-use sim_hal::dem::{SimConfig, Simulation};
 
 const RHO: f64 = 4430.0;
 const R: f64 = 17e-6;
@@ -358,9 +358,7 @@ fn poured_packing(friction: f64, seed: u64) -> f64 {
     let vol: f64 = sim
         .positions()
         .iter()
-        .map(|q| {
-            sim_hal::dem::metrics::sphere_volume_in_box(q[0], q[2], 0.5 * d, -1.0, 1.0, z0, z1)
-        })
+        .map(|q| dem::metrics::sphere_volume_in_box(q[0], q[2], 0.5 * d, -1.0, 1.0, z0, z1))
         .sum();
     vol / (lx * ly * (z1 - z0))
 }

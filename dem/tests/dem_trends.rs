@@ -3,7 +3,7 @@
 //! velocity V0 = 10 mm/s. Each test states what it compares and what it
 //! measured; the numbers are also in `docs/dem.md`.
 
-use sim_hal::dem::{RecoatMetrics, RecoatParams, ReposeParams, run_recoat, run_repose};
+use dem::{RecoatMetrics, RecoatParams, ReposeParams, run_recoat, run_repose};
 
 /// The thesis's reference blade velocity V0, mm/s.
 const V0: f64 = 10.0;

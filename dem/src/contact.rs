@@ -172,9 +172,9 @@ pub struct ContactModel {
 /// ζ = −ln e / √(π² + ln² e).
 ///
 /// ```
-/// let z = sim_hal::dem::contact::linear_damping_ratio(1.0);
+/// let z = dem::contact::linear_damping_ratio(1.0);
 /// assert_eq!(z, 0.0);
-/// let z = sim_hal::dem::contact::linear_damping_ratio(0.5);
+/// let z = dem::contact::linear_damping_ratio(0.5);
 /// assert!((z - 0.2154).abs() < 1e-4);
 /// ```
 pub fn linear_damping_ratio(e: f64) -> f64 {
@@ -341,7 +341,7 @@ impl ContactModel {
     /// linearly to zero at the cut-off gap.
     ///
     /// ```
-    /// use sim_hal::dem::contact::{ContactModel, ContactParams};
+    /// use dem::contact::{ContactModel, ContactParams};
     /// let m = ContactModel::new(&ContactParams::default(), 17e-6, 9e-11);
     /// let r = 8.5e-6;
     /// let f0 = 4.0 * std::f64::consts::PI * 1e-4 * r;

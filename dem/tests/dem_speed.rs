@@ -6,11 +6,11 @@
 
 use std::time::Instant;
 
+use dem::geometry::Wall;
+use dem::neighbors::Domain;
+use dem::scenario::{self, Numerics};
+use dem::{ContactParams, SizeSpec};
 use rand::SeedableRng;
-use sim_hal::dem::geometry::Wall;
-use sim_hal::dem::neighbors::Domain;
-use sim_hal::dem::scenario::{self, Numerics};
-use sim_hal::dem::{ContactParams, SizeSpec};
 
 #[test]
 fn a_thousand_cohesive_particles_step_at_more_than_2e5_particle_steps_per_second() {

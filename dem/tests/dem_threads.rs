@@ -5,13 +5,13 @@
 //! gives the same positions, velocities and spins bit for bit on one, two
 //! and three threads.
 
+use dem::geometry::Wall;
+use dem::neighbors::Domain;
+use dem::scenario::{self, Numerics};
+use dem::system::PARALLEL_MIN_PARTICLES;
+use dem::{ContactParams, SizeSpec};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
-use sim_hal::dem::geometry::Wall;
-use sim_hal::dem::neighbors::Domain;
-use sim_hal::dem::scenario::{self, Numerics};
-use sim_hal::dem::system::PARALLEL_MIN_PARTICLES;
-use sim_hal::dem::{ContactParams, SizeSpec};
 
 type State = (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<[f64; 3]>, u64);
 

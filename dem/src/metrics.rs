@@ -29,7 +29,7 @@ fn disk_left_of(rho: f64, u: f64) -> f64 {
 /// holds the whole cross-section; otherwise 12-point Gauss–Legendre in z.
 ///
 /// ```
-/// let v = sim_hal::dem::metrics::sphere_volume_in_box(0.0, 0.0, 1.0, -2.0, 2.0, -2.0, 0.0);
+/// let v = dem::metrics::sphere_volume_in_box(0.0, 0.0, 1.0, -2.0, 2.0, -2.0, 0.0);
 /// assert!((v - 2.0 / 3.0 * std::f64::consts::PI).abs() < 1e-12);
 /// ```
 pub fn sphere_volume_in_box(x: f64, z: f64, r: f64, x0: f64, x1: f64, z0: f64, z1: f64) -> f64 {
