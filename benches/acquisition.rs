@@ -16,7 +16,6 @@
 #[path = "../tests/common/collision_latency.rs"]
 mod collision_latency;
 
-use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -27,17 +26,16 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 use recoater::acquisition::{
-    Conditioned, Conditioner, Fanout, LiveHub, Recorder, RecordingReport, RecordingSpec, Sidecar,
+    Conditioner, Fanout, LiveHub, Pass, Recorder, RecordingReport, RecordingSpec, Sidecar,
 };
 use recoater::config::Config;
 use recoater::force::eval::{CAL_POSITIONS, SimSession};
 use recoater::force::{Calibration, ForceModel};
 use recoater::recoat::RecoatParams;
-use recoater::trace::{SummaryAcc, TraceRow};
 use sim_hal::SimMachine;
 use sim_hal::flexure::FlexureResponse;
 
-use collision_latency::{Monitor, quantile, runqueue_wait_s};
+use collision_latency::{quantile, runqueue_wait_s};
 
 /// Raw samples per block and rate of the simulated bridges.
 const BLOCK_SAMPLES: usize = 100;
@@ -63,21 +61,13 @@ fn median(v: &[f64]) -> f64 {
     s[s.len() / 2]
 }
 
-/// The device task's pass loop without the axis commands: every block is
-/// conditioned, checked, given its carriage position by interpolation
-/// between axis reads, and handed to the fan-out.
+/// The device task's pass pipeline ([`Pass`]) without the axis commands:
+/// every block is conditioned, checked, given its carriage position by
+/// interpolation between axis reads, and handed to the fan-out.
 struct Pipeline {
-    conditioner: Conditioner,
-    monitor: Monitor,
-    fanout: Fanout,
-    fresh: Vec<Conditioned>,
-    pending: VecDeque<Conditioned>,
-    reads: VecDeque<(f64, f64)>,
-    acc: SummaryAcc,
-    t_rec0: f64,
+    pass: Pass,
+    /// Blocks in which a sample crossed a collision limit.
     trips: u64,
-    blocks: u64,
-    lost_samples: u64,
 }
 
 /// Where a pipeline delivers.
@@ -93,12 +83,13 @@ struct Outputs<'a> {
 }
 
 impl Pipeline {
-    /// Starts the recorder (inside a tokio runtime).
+    /// Starts the recorder (inside a tokio runtime) for a pass that starts
+    /// at device time `t_rec0` with the carriage at `x0_mm`.
     fn start(
         config: &Config,
         model: Arc<ForceModel>,
         tare: Tare,
-        t_rec0: f64,
+        (t_rec0, x0_mm): (f64, f64),
         out: Outputs,
     ) -> Self {
         let Outputs {
@@ -129,90 +120,35 @@ impl Pipeline {
             raw_file: raw.then(|| "raw.bin".into()),
         };
         let recorder = Recorder::start(spec, &sidecar).expect("recorder starts");
+        let conditioner = Conditioner::new(config.bridges.decimation, tare, model);
+        let fanout = Fanout::new(recorder, live);
         Self {
-            conditioner: Conditioner::new(config.bridges.decimation, tare, model),
-            monitor: Monitor::new(&config.collision),
-            fanout: Fanout::new(recorder, live),
-            fresh: Vec::new(),
-            pending: VecDeque::new(),
-            reads: VecDeque::new(),
-            acc: SummaryAcc::default(),
-            t_rec0,
+            pass: Pass::new(conditioner, &config.collision, fanout, t_rec0, x0_mm),
             trips: 0,
-            blocks: 0,
-            lost_samples: 0,
         }
     }
 
     /// One block and the axis read `(t_s, x_mm)` that followed it.
     fn push(&mut self, block: &BridgeBlock, read: (f64, f64)) {
-        self.blocks += 1;
-        self.lost_samples += block.lost_samples;
-        self.fanout.recorder.raw(block);
-        self.fresh.clear();
-        self.conditioner.push(block, &mut self.fresh);
-        let t_rec0 = self.t_rec0;
-        self.fresh.retain(|s| s.t_s >= t_rec0);
-        for s in &self.fresh {
-            if self.monitor.check(s.t_s, s.fx_n, s.fz_n).is_some() {
-                self.trips += 1;
-            }
+        if self.pass.push(block).is_some() {
+            self.trips += 1;
         }
-        self.pending.extend(self.fresh.drain(..));
-        if self.reads.back().is_none_or(|&(t, _)| read.0 > t) {
-            self.reads.push_back(read);
-        }
-        let rows = self.position_rows(Some(read.0));
-        self.fanout.send(rows);
-        assert!(!self.fanout.recorder.failed(), "the recorder stopped");
-    }
-
-    /// As `position_rows` in the device task.
-    fn position_rows(&mut self, up_to: Option<f64>) -> Vec<TraceRow> {
-        let mut rows = Vec::with_capacity(self.pending.len());
-        while let Some(s) = self.pending.front() {
-            if up_to.is_some_and(|t| s.t_s > t) {
-                break;
-            }
-            let s = self.pending.pop_front().expect("non-empty");
-            self.acc.add(s.fx_n, s.fz_n);
-            rows.push(TraceRow {
-                t_s: s.t_s - self.t_rec0,
-                x_mm: x_at(&self.reads, s.t_s),
-                fx_n: s.fx_n,
-                fz_n: s.fz_n,
-                uv: s.uv,
-                position: s.position,
-            });
-        }
-        let oldest_needed = self
-            .pending
-            .front()
-            .map(|s| s.t_s)
-            .or_else(|| rows.last().map(|r| r.t_s + self.t_rec0));
-        if let Some(t) = oldest_needed {
-            while self.reads.len() > 2 && self.reads[1].0 <= t {
-                self.reads.pop_front();
-            }
-        }
-        rows
+        self.pass.axis(read.0, read.1, false);
+        assert!(!self.pass.recorder_failed(), "the recorder stopped");
     }
 
     /// Flushes everything and waits for the recorder; returns its report and
     /// the samples dropped for live subscribers.
     async fn finish(mut self) -> (RecordingReport, u64, Stats) {
-        let rows = self.position_rows(None);
-        self.fanout.send(rows);
-        self.fanout.flush();
-        let live_lost = self.fanout.live_lost();
-        let report = self.fanout.recorder.finish().await.expect("trace written");
+        self.pass.cut(None);
+        let r = self.pass.finish().await.expect("trace written");
         let stats = Stats {
-            blocks: self.blocks,
-            lost_samples: self.lost_samples,
+            blocks: r.blocks,
+            lost_samples: r.bridge_lost_samples,
             trips: self.trips,
-            rows: self.acc.summary().samples,
+            rows: r.summary.samples,
         };
-        (report, live_lost, stats)
+        (r.recording, r.live_lost_samples, stats)
     }
 }
 
@@ -223,22 +159,6 @@ struct Stats {
     lost_samples: u64,
     trips: u64,
     rows: u64,
-}
-
-/// Linear interpolation between the reads around `t_s`, as the device task.
-fn x_at(reads: &VecDeque<(f64, f64)>, t_s: f64) -> f64 {
-    let Some(&(t_first, x_first)) = reads.front() else {
-        return 0.0;
-    };
-    if t_s <= t_first {
-        return x_first;
-    }
-    let k = reads.partition_point(|&(t, _)| t < t_s);
-    match (reads.get(k.wrapping_sub(1)), reads.get(k)) {
-        (Some(&(t0, x0)), Some(&(t1, x1))) if t1 > t0 => x0 + (t_s - t0) / (t1 - t0) * (x1 - x0),
-        (_, Some(&(_, x))) | (Some(&(_, x)), None) => x,
-        (None, None) => x_first,
-    }
 }
 
 fn combined_model(config: &Config) -> ForceModel {
@@ -322,7 +242,7 @@ async fn throughput_once(
         config,
         Arc::clone(model),
         Tare { offsets_uv },
-        0.0,
+        (0.0, 0.0),
         Outputs {
             dir: dir.path(),
             raw,
@@ -474,14 +394,15 @@ async fn real_rate(config: &Config, window_s: f64, windows: usize, pipeline: boo
         }
         (rows, lost)
     });
-    let t_rec0 = axis.status().await.expect("status").at.as_secs_f64();
+    let first = axis.status().await.expect("status");
+    let t_rec0 = first.at.as_secs_f64();
     let started = Instant::now();
     let mut p = pipeline.then(|| {
         Pipeline::start(
             config,
             Arc::new(combined_model(config)),
             tare,
-            t_rec0,
+            (t_rec0, first.position_mm),
             Outputs {
                 dir: dir.path(),
                 raw: config.recording.raw,
@@ -563,7 +484,7 @@ async fn real_rate(config: &Config, window_s: f64, windows: usize, pipeline: boo
 /// Process CPU while the device task runs a recoat pass at `velocity_mm_s`
 /// (31 s at 10 mm/s), sampled every `window_s` wall seconds of the pass.
 async fn device_pass_cpu(config: &Config, velocity_mm_s: f64, window_s: f64) -> Vec<f64> {
-    use recoater::device::{self, Devices, Phase};
+    use recoater::machine::{self, Devices, Phase};
     let m = SimMachine::new(config.machine_spec(), config.sim.clone());
     let dir = tempfile::tempdir().expect("tempdir");
     let runs = Arc::new(recoater::runs::RunStore::open(dir.path()).expect("store"));
@@ -576,7 +497,7 @@ async fn device_pass_cpu(config: &Config, velocity_mm_s: f64, window_s: f64) -> 
         gauge: None,
         clock: m.clock(),
     };
-    let (handle, _join) = device::spawn(devices, Arc::new(config.clone()), runs, blade);
+    let (handle, _join) = machine::spawn(devices, Arc::new(config.clone()), runs, blade);
     let mut sub = handle.subscribe();
     let reader = tokio::spawn(async move { while sub.recv().await.is_some() {} });
     handle

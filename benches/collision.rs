@@ -21,7 +21,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use collision_latency::{Cause, CollisionRig, RunLatency, quantile};
+use collision_latency::{CollisionRig, RunLatency, quantile};
+use recoater::acquisition::CollisionCause as Cause;
 
 /// Where the part stands, mm from home: before the powder (40 mm), so the
 /// only force on the blade is the part's.

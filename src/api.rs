@@ -12,7 +12,7 @@ use serde_json::json;
 
 use crate::blade::BladeReport;
 use crate::config::Config;
-use crate::device::{BladeError, DeviceHandle, MachineStatus, StartError};
+use crate::machine::{BladeError, DeviceHandle, MachineStatus, StartError};
 use crate::recoat::RecoatRequest;
 use crate::runs::{RunRecord, RunStore};
 
@@ -311,7 +311,7 @@ async fn metrics(State(s): State<AppState>) -> Result<Response, ApiError> {
         .counts()
         .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
     let st = s.device.status();
-    let busy = f64::from(u8::from(st.state != crate::device::DaemonState::Idle));
+    let busy = f64::from(u8::from(st.state != crate::machine::DaemonState::Idle));
     let linked = st.link.map_or(1.0, |l| {
         f64::from(u8::from(l != hal::stepper::LinkState::Disconnected))
     });
@@ -689,7 +689,7 @@ async fn home(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiE
     responses((status = 200, description = "Sweep file, rows, model file and fit", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 async fn identify(
     State(s): State<AppState>,
-) -> Result<Json<crate::device::IdentifyReport>, ApiError> {
+) -> Result<Json<crate::machine::IdentifyReport>, ApiError> {
     // The sweep is a run of its own in the history (kind `identification`).
     let rec = s
         .runs

@@ -19,7 +19,7 @@ use tokio::sync::Notify;
 
 use tokio::sync::watch;
 
-use crate::device::{DeviceHandle, StartError};
+use crate::machine::{DeviceHandle, StartError};
 use crate::recoat::RecoatParams;
 use crate::runs::{RunRecord, RunState, RunStore, now_rfc3339};
 use crate::sequence::{Control, Phase, Plan, Progress, Runner};
@@ -699,7 +699,7 @@ impl Jobs {
         c.cancel("cancelled by the operator");
         // A step that moves the machine or reads it ends only when the
         // device task is interrupted.
-        let busy = self.device.status().state != crate::device::DaemonState::Idle;
+        let busy = self.device.status().state != crate::machine::DaemonState::Idle;
         if busy {
             self.device
                 .stop()

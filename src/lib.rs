@@ -11,10 +11,10 @@ pub mod config;
 pub mod ctl;
 pub mod dashboard;
 pub mod dem_cli;
-pub mod device;
 pub mod discrepancy;
 pub mod force;
 pub mod jobs;
+pub mod machine;
 pub mod metrics;
 pub mod plot;
 pub mod positioner;
@@ -31,7 +31,7 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 
 use config::{Backend, Config};
-use device::Devices;
+use machine::Devices;
 use runs::RunStore;
 
 /// Longest wait for the device task to reach the safe state at shutdown.
@@ -74,7 +74,7 @@ fn spawn_devices<S: hal::stepper::Stepper + 'static>(
     config: Arc<Config>,
     runs: Arc<RunStore>,
     blade: blade::Blade,
-) -> (device::DeviceHandle, tokio::task::JoinHandle<()>) {
+) -> (machine::DeviceHandle, tokio::task::JoinHandle<()>) {
     let devices = Devices {
         stepper,
         piezo: m.piezo(),
@@ -83,7 +83,7 @@ fn spawn_devices<S: hal::stepper::Stepper + 'static>(
         gauge: Some(Box::new(m.gauge(0.15))),
         clock: m.clock(),
     };
-    device::spawn(devices, config, runs, blade)
+    machine::spawn(devices, config, runs, blade)
 }
 
 /// The real machine's devices: the NI-DAQmx library first (so a machine
@@ -199,7 +199,7 @@ pub async fn serve(
                 tinyg = %tinyg.0,
                 "hardware backend: TinyG and NI-DAQmx devices open"
             );
-            device::spawn(devices, Arc::clone(&config), Arc::clone(&runs), blade)
+            machine::spawn(devices, Arc::clone(&config), Arc::clone(&runs), blade)
         }
     };
     let time_scale = match config.machine.backend {

@@ -40,7 +40,7 @@ use serde_json::json;
 
 use crate::calseq::{self, Axis, MAX_SAMPLES, ReadingsLog};
 use crate::config::Config;
-use crate::device::DeviceHandle;
+use crate::machine::DeviceHandle;
 use crate::recoat::{RecoatParams, RecoatRequest};
 use crate::runs::{RunState, RunStore, now_rfc3339};
 

@@ -327,7 +327,7 @@ async fn a_panic_while_holding_the_daq_devices_writes_0_v() {
     let clock = hal::Clock::real();
     let lib = hal::daqmx::Daqmx::load(Some(&lib_path)).unwrap();
     let machine = SimMachine::new(config.machine_spec(), SimParams::default());
-    let mut dev = recoater::device::Devices {
+    let mut dev = recoater::machine::Devices {
         stepper: machine.stepper(),
         piezo: hal::daqmx::DaqmxPiezo::open(
             &lib,

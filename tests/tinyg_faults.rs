@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use hal::piezo::PiezoVolts;
 use hal::tinyg::{TinyG, TinygSettings};
 use recoater::config::Config;
-use recoater::device::{self, Devices, Phase, StartError};
+use recoater::machine::{self, Devices, Phase, StartError};
 use recoater::recoat::RecoatParams;
 use recoater::runs::{RunState, RunStore};
 use sim_hal::SimMachine;
@@ -16,7 +16,7 @@ use sim_hal::tinyg_emu::{EmulatorConfig, Fault, TinygEmulator};
 struct Rig {
     machine: SimMachine,
     emu: TinygEmulator,
-    handle: device::DeviceHandle,
+    handle: machine::DeviceHandle,
     runs: Arc<RunStore>,
     _dir: tempfile::TempDir,
 }
@@ -44,7 +44,7 @@ async fn rig() -> Rig {
         clock: machine.clock(),
     };
     let blade = recoater::blade::Blade::load(&config, dir.path()).unwrap();
-    let (handle, _join) = device::spawn(devices, Arc::new(config), Arc::clone(&runs), blade);
+    let (handle, _join) = machine::spawn(devices, Arc::new(config), Arc::clone(&runs), blade);
     Rig {
         machine,
         emu,
@@ -136,7 +136,7 @@ async fn an_alarm_ends_the_run_and_blocks_recoats_until_cleared() {
     let rec = wait_final(&r, id).await;
     assert_eq!(rec.state, RunState::Fault, "{rec:?}");
     assert_eq!(r.machine.probe().piezo, PiezoVolts::SAFE);
-    w.wait_for(|s| s.state == device::DaemonState::Idle)
+    w.wait_for(|s| s.state == machine::DaemonState::Idle)
         .await
         .unwrap();
     let e = r.handle.recoat(params(50.0)).await.unwrap_err();

@@ -8,61 +8,13 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use recoater::acquisition::Sidecar;
+use recoater::acquisition::{CollisionCause, CollisionMonitor};
 use recoater::blade::Blade;
-use recoater::config::{CollisionConfig, Config};
-use recoater::device::{self, DeviceHandle, Devices};
+use recoater::config::Config;
+use recoater::machine::{self, DeviceHandle, Devices};
 use recoater::recoat::RecoatParams;
 use recoater::runs::{RunState, RunStore};
 use sim_hal::SimMachine;
-
-/// The limits of `CollisionMonitor::check` in `src/device.rs`, applied the
-/// same way: |Fx|, |Fz|, and the rise of |F| between consecutive samples.
-pub struct Monitor {
-    max_fx_n: f64,
-    max_fz_n: f64,
-    max_rate_n_per_s: f64,
-    last: Option<(f64, f64)>,
-}
-
-/// Which limit a sample crossed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Cause {
-    /// |Fx| above `max_fx_n`.
-    Fx,
-    /// |Fz| above `max_fz_n`.
-    Fz,
-    /// |F| rose faster than `max_rate_n_per_s`.
-    Rate,
-}
-
-impl Monitor {
-    pub fn new(c: &CollisionConfig) -> Self {
-        Self {
-            max_fx_n: c.max_fx_n,
-            max_fz_n: c.max_fz_n,
-            max_rate_n_per_s: c.max_rate_n_per_s,
-            last: None,
-        }
-    }
-
-    /// The limit this sample crosses, checked in the device task's order.
-    pub fn check(&mut self, t_s: f64, fx_n: f64, fz_n: f64) -> Option<Cause> {
-        let mag = fx_n.hypot(fz_n);
-        let rate = self
-            .last
-            .filter(|(t0, _)| t_s > *t0)
-            .map(|(t0, m0)| (mag - m0) / (t_s - t0));
-        self.last = Some((t_s, mag));
-        if fx_n.abs() > self.max_fx_n {
-            Some(Cause::Fx)
-        } else if fz_n.abs() > self.max_fz_n {
-            Some(Cause::Fz)
-        } else {
-            rate.filter(|r| *r > self.max_rate_n_per_s)
-                .map(|_| Cause::Rate)
-        }
-    }
-}
 
 /// `(t_s, fx_n, fz_n)` of every row of a trace file.
 pub fn read_trace_forces(path: &Path) -> Vec<(f64, f64, f64)> {
@@ -88,7 +40,7 @@ pub struct RunLatency {
     /// averaging group), s.
     pub crossing_s: f64,
     /// The limit it crossed.
-    pub cause: Cause,
+    pub cause: CollisionCause,
     /// Device time at which the axis went into feedhold, s.
     pub feedhold_s: f64,
     /// End of the bridge block holding the crossing sample, device s
@@ -143,7 +95,7 @@ impl CollisionRig {
             clock: machine.clock(),
         };
         let (handle, _join) =
-            device::spawn(devices, Arc::new(config.clone()), Arc::clone(&runs), blade);
+            machine::spawn(devices, Arc::new(config.clone()), Arc::clone(&runs), blade);
         Self {
             config,
             machine,
@@ -186,12 +138,13 @@ impl CollisionRig {
             &std::fs::read_to_string(run_dir.join("trace.json")).map_err(|e| e.to_string())?,
         )
         .map_err(|e| e.to_string())?;
-        let mut monitor = Monitor::new(&self.config.collision);
+        // The device task's own monitor, run over the recorded trace.
+        let mut monitor = CollisionMonitor::new(&self.config.collision);
         let (crossing_s, cause) = read_trace_forces(&self.runs.trace_path(id))
             .into_iter()
             .find_map(|(t, fx, fz)| {
                 let t = t + sidecar.t0_device_s;
-                monitor.check(t, fx, fz).map(|c| (t, c))
+                monitor.check(t, fx, fz).map(|c| (t, c.cause))
             })
             .ok_or_else(|| format!("run {id}: no trace sample crosses a limit"))?;
         let feedhold_s = self

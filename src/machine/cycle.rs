@@ -1,0 +1,365 @@
+//! The recoat cycle (thesis sequence): home, pistons, blade, tare, the
+//! recorded pass through the acquisition pipeline, return with the blade up.
+
+use super::*;
+
+/// Per-run bookkeeping.
+pub(super) struct RunCtx {
+    id: u64,
+    /// The pass's pipeline while it records.
+    pass: Option<Pass>,
+    /// Force statistics of the pass, once it has ended.
+    summary: ForceSummary,
+    recording: Option<crate::runs::RecordingStats>,
+    lost_samples: u64,
+    piezo_range: [f64; 2],
+}
+
+impl RunCtx {
+    /// Ends the recording, if one runs: every queued row reaches the disk.
+    pub(super) async fn finish_recording(&mut self) -> Result<(), String> {
+        let Some(pass) = self.pass.take() else {
+            return Ok(());
+        };
+        self.summary = pass.summary();
+        let rep = pass
+            .finish()
+            .await
+            .map_err(|e| format!("trace file: {e}"))?;
+        let rec = rep.recording;
+        let live_lost_samples = rep.live_lost_samples;
+        self.recording = Some(crate::runs::RecordingStats {
+            trace_rows: rec.rows,
+            raw_blocks: rec.raw_blocks,
+            recorder_lost_samples: rec.lost_rows,
+            recorder_lost_raw_blocks: rec.lost_raw_blocks,
+            live_lost_samples,
+        });
+        if rec.lost_rows > 0 || rec.lost_raw_blocks > 0 || live_lost_samples > 0 {
+            tracing::warn!(
+                run = self.id,
+                ?rec,
+                live_lost_samples,
+                "consumers missed samples"
+            );
+        }
+        Ok(())
+    }
+
+    pub(super) fn note_volts(&mut self, v: PiezoVolts) {
+        for x in [v.left_v, v.right_v] {
+            self.piezo_range[0] = self.piezo_range[0].min(x);
+            self.piezo_range[1] = self.piezo_range[1].max(x);
+        }
+    }
+}
+
+impl<S, P, B, L> Task<S, P, B, L>
+where
+    S: Stepper,
+    P: PiezoOutput,
+    B: BridgeInput,
+    L: Platform,
+{
+    /// Runs one recoat and records its end. Returns true if the daemon is
+    /// shutting down.
+    pub(super) async fn run_recoat(&mut self, id: u64, params: RecoatParams) -> bool {
+        tracing::info!(run = id, ?params, "recoat started");
+        self.status.state = DaemonState::Recoating;
+        self.status.current_run = Some(id);
+        self.publish();
+        let cal_id = self.force_model.id();
+        let blade_model = self.blade.model().id.clone();
+        self.store(id, |r| {
+            r.state = RunState::Running;
+            r.started_at = Some(now_rfc3339());
+            r.calibration_id = Some(cal_id);
+            r.positioner_model_id = Some(blade_model);
+        });
+        let mut ctx = RunCtx {
+            id,
+            pass: None,
+            summary: ForceSummary::default(),
+            recording: None,
+            lost_samples: 0,
+            piezo_range: [0.0, 0.0],
+        };
+        let result = self.cycle(&mut ctx, params).await;
+        if result.is_err() {
+            self.make_safe().await;
+        }
+        ctx.note_volts(self.dev.piezo.last_written());
+        let trace_error = ctx.finish_recording().await.err();
+        let result = match (result, &trace_error) {
+            (Ok(()), Some(e)) => Err(Abort::Fault(e.clone())),
+            (r, _) => r,
+        };
+        let (state, message, reply, shutdown) = match result {
+            Ok(()) => (RunState::Completed, None, None, false),
+            Err(Abort::Stop(reply)) => (
+                RunState::Aborted,
+                Some("stopped by the operator".to_string()),
+                Some(reply),
+                false,
+            ),
+            Err(Abort::Shutdown) => (
+                RunState::Aborted,
+                Some("the daemon shut down".to_string()),
+                None,
+                true,
+            ),
+            Err(Abort::Fault(m)) => {
+                crate::metrics::Metrics::add(&self.metrics.device_faults, 1);
+                self.status.last_error = Some(m.clone());
+                (RunState::Fault, Some(m), None, false)
+            }
+            Err(Abort::Disconnected(m)) => {
+                crate::metrics::Metrics::add(&self.metrics.link_losses, 1);
+                self.status.last_error = Some(m.clone());
+                (RunState::Disconnected, Some(m), None, false)
+            }
+            Err(Abort::Collision(m)) => {
+                crate::metrics::Metrics::add(&self.metrics.collision_trips, 1);
+                self.status.last_error = Some(m.clone());
+                (RunState::Collision, Some(m), None, false)
+            }
+        };
+        let summary = ctx.summary;
+        let (lost, range, recording) = (ctx.lost_samples, ctx.piezo_range, ctx.recording);
+        if let Some(r) = recording {
+            crate::metrics::Metrics::add(
+                &self.metrics.consumer_lost_samples,
+                r.recorder_lost_samples + r.live_lost_samples,
+            );
+        }
+        self.store(id, |r| {
+            r.state = state;
+            r.finished_at = Some(now_rfc3339());
+            r.summary = Some(summary);
+            r.lost_samples = lost;
+            if recording.is_some() {
+                r.recording = recording;
+            }
+            r.piezo_range_v = Some(range);
+            r.message = message;
+        });
+        tracing::info!(run = id, ?state, "recoat ended");
+        self.status.state = DaemonState::Idle;
+        self.status.phase = None;
+        self.status.current_run = None;
+        self.publish();
+        if let Some(reply) = reply {
+            let _ = reply.send(Some(id));
+        }
+        shutdown
+    }
+
+    pub(super) async fn read_block(&mut self, ctx: &mut RunCtx) -> Result<BridgeBlock, Abort> {
+        let b = self
+            .dev
+            .bridges
+            .read_block()
+            .await
+            .map_err(fault("bridge input"))?;
+        use crate::metrics::Metrics;
+        Metrics::add(&self.metrics.bridge_blocks, 1);
+        Metrics::add(&self.metrics.bridge_samples, b.samples_uv.len() as u64);
+        Metrics::add(&self.metrics.bridge_lost_samples, b.lost_samples);
+        if b.lost_samples > 0 {
+            tracing::warn!(run = ctx.id, lost = b.lost_samples, "bridge samples lost");
+            ctx.lost_samples += b.lost_samples;
+        }
+        Ok(b)
+    }
+
+    /// The thesis sequence: home if needed, set the pistons and the blade,
+    /// tare, record the pass, return home with the blade up.
+    pub(super) async fn cycle(&mut self, ctx: &mut RunCtx, params: RecoatParams) -> Result<(), Abort> {
+        let id = ctx.id;
+        let clock = self.dev.clock;
+        let config = Arc::clone(&self.config);
+
+        self.set_phase(Some(Phase::Homing));
+        let t = clock.now_s();
+        let s = self
+            .dev
+            .stepper
+            .status()
+            .await
+            .map_err(axis("stepper status"))?;
+        if !s.homed {
+            self.dev.stepper.home().await.map_err(axis("homing"))?;
+            let s = self.wait_idle(id).await?;
+            if !s.homed {
+                return Err(Abort::Fault("the homing cycle did not complete".into()));
+            }
+        }
+        let homing_s = clock.now_s() - t;
+        self.store(id, |r| r.timings.homing_s = Some(homing_s));
+
+        self.set_phase(Some(Phase::Preparing));
+        let t = clock.now_s();
+        self.dev
+            .platform
+            .prepare_layer(params.layer_um)
+            .await
+            .map_err(fault("platform"))?;
+        self.dev
+            .platform
+            .prepare_pass(params.layer_um, params.velocity_mm_s)
+            .await
+            .map_err(fault("platform"))?;
+        self.poll_inbox(id)?;
+        // The pass starts from home with the blade set there (the wipe-out,
+        // if one is due, happens off the powder).
+        let s = self.poll_axis().await?;
+        if s.position_mm.abs() > ARRIVED_MM {
+            self.raise_blade().await.map_err(fault("piezo"))?;
+            self.dev
+                .stepper
+                .move_to(0.0, params.velocity_mm_s)
+                .await
+                .map_err(axis("move home"))?;
+            self.wait_idle(id).await?;
+        }
+        self.move_blade(params.blade_height_um, 0.0)
+            .await
+            .map_err(|e| Abort::Fault(format!("blade: {e}")))?;
+        let pv = self.dev.piezo.last_written();
+        ctx.note_volts(pv);
+        let volts = pv;
+        self.poll_inbox(id)?;
+
+        self.set_phase(Some(Phase::Taring));
+        self.dev
+            .bridges
+            .start()
+            .await
+            .map_err(fault("bridge input"))?;
+        let mut blocks = Vec::new();
+        let mut taken_s = 0.0;
+        while taken_s < config.recoat.tare_s {
+            let b = self.read_block(ctx).await?;
+            taken_s += b.samples_uv.len() as f64 * b.dt_s;
+            blocks.push(b);
+            self.poll_inbox(id)?;
+        }
+        let tare = Tare::measure(&blocks).ok_or_else(|| Abort::Fault("no tare data".into()))?;
+        drop(blocks);
+        let prepare_s = clock.now_s() - t;
+        self.store(id, |r| {
+            r.timings.prepare_s = Some(prepare_s);
+            r.tare_uv = Some(tare.offsets_uv);
+            r.piezo_v = Some(volts);
+        });
+
+        self.set_phase(Some(Phase::Pass));
+        let first = self
+            .dev
+            .stepper
+            .status()
+            .await
+            .map_err(axis("stepper status"))?;
+        let t_rec0 = first.at.as_secs_f64();
+        let recording = &config.recording;
+        let spec = RecordingSpec {
+            trace: self.runs.trace_path(id),
+            sidecar: self.runs.run_dir(id).join("trace.json"),
+            raw: recording.raw.then(|| self.runs.run_dir(id).join("raw.bin")),
+            flush_interval: Duration::from_secs_f64(recording.flush_interval_s),
+            queue: recording.recorder_queue_batches,
+        };
+        let sidecar = Sidecar {
+            columns: crate::trace::HEADER.split(',').map(String::from).collect(),
+            run_id: id,
+            calibration_id: self.force_model.id(),
+            positioner_model_id: self.blade.model().id.clone(),
+            sample_rate_hz: self.dev.bridges.sample_rate().hz(),
+            decimation: config.bridges.decimation,
+            tare_uv: tare.offsets_uv,
+            t0_device_s: t_rec0,
+            raw_file: spec.raw.as_ref().map(|_| "raw.bin".to_string()),
+        };
+        let recorder = Recorder::start(spec, &sidecar).map_err(fault("trace file"))?;
+        let conditioner = Conditioner::new(
+            config.bridges.decimation,
+            tare,
+            Arc::clone(&self.force_model),
+        );
+        ctx.pass = Some(Pass::new(
+            conditioner,
+            &config.collision,
+            Fanout::new(recorder, Arc::clone(&self.live)),
+            t_rec0,
+            first.position_mm,
+        ));
+        self.dev
+            .stepper
+            .move_to(params.travel_mm, params.velocity_mm_s)
+            .await
+            .map_err(axis("pass move"))?;
+        let mut arrived_at = None;
+        loop {
+            let block = self.read_block(ctx).await?;
+            let pass = ctx.pass.as_mut().expect("recording during the pass");
+            if let Some(hit) = pass.push(&block) {
+                // Feedhold first (fastest), then the blade up; make_safe
+                // repeats both and waits for the axis to stop.
+                let _ = self.dev.stepper.feedhold().await;
+                let _ = self.raise_blade().await;
+                tracing::warn!(run = id, "collision: {hit}");
+                let read = self.dev.stepper.status().await.ok();
+                pass.cut(read.map(|s| (s.at.as_secs_f64(), s.position_mm)));
+                return Err(Abort::Collision(hit.to_string()));
+            }
+            if pass.recorder_failed() {
+                return Err(Abort::Fault(
+                    "trace file: the recorder stopped (see the run's message)".into(),
+                ));
+            }
+            let cur = self.poll_axis().await?;
+            let stopped = cur.state.is_idle();
+            if stopped && (cur.position_mm - params.travel_mm).abs() > ARRIVED_MM {
+                return Err(Abort::Fault(format!(
+                    "the axis stopped at x = {:.3} mm short of {:.3} mm",
+                    cur.position_mm, params.travel_mm
+                )));
+            }
+            let done = stopped && block.t0_s >= *arrived_at.get_or_insert(cur.at.as_secs_f64());
+            ctx.pass.as_mut().expect("recording during the pass").axis(
+                cur.at.as_secs_f64(),
+                cur.position_mm,
+                done,
+            );
+            self.poll_inbox(id)?;
+            if done {
+                break;
+            }
+        }
+        let pass_s = arrived_at.unwrap_or(t_rec0) - t_rec0;
+        self.dev
+            .bridges
+            .stop()
+            .await
+            .map_err(fault("bridge input"))?;
+        ctx.finish_recording().await.map_err(Abort::Fault)?;
+        let summary = ctx.summary;
+        self.store(id, |r| {
+            r.timings.pass_s = Some(pass_s);
+            r.summary = Some(summary);
+        });
+
+        self.set_phase(Some(Phase::Returning));
+        let t = clock.now_s();
+        self.raise_blade().await.map_err(fault("piezo"))?;
+        self.dev
+            .stepper
+            .move_to(0.0, params.velocity_mm_s)
+            .await
+            .map_err(axis("return move"))?;
+        self.wait_idle(id).await?;
+        let return_s = clock.now_s() - t;
+        self.store(id, |r| r.timings.return_s = Some(return_s));
+        Ok(())
+    }
+}
