@@ -690,39 +690,9 @@ async fn home(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiE
 async fn identify(
     State(s): State<AppState>,
 ) -> Result<Json<crate::machine::IdentifyReport>, ApiError> {
-    // The sweep is a run of its own in the history (kind `identification`).
-    let rec = s
-        .runs
-        .create_kind("identification", None, |r| {
-            r.state = crate::runs::RunState::Running;
-            r.started_at = Some(crate::runs::now_rfc3339());
-        })
-        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    // The machine task records the sweep as a run of its own (kind
+    // `identification`), as it does for a sequence's identify step.
     let out = s.device.identify().await;
-    let stored = s.runs.update(rec.id, |r| {
-        use crate::runs::RunState;
-        r.finished_at = Some(crate::runs::now_rfc3339());
-        match &out {
-            Ok(report) => {
-                r.state = RunState::Completed;
-                r.result = Some(json!(report));
-            }
-            Err(e) => {
-                r.state = match e {
-                    BladeError::Stopped(_) => RunState::Aborted,
-                    BladeError::Device(_) => RunState::Fault,
-                    _ => RunState::Aborted,
-                };
-                r.message = Some(match e {
-                    BladeError::Device(m) | BladeError::Stopped(m) => m.clone(),
-                    other => format!("not started: {other}"),
-                });
-            }
-        }
-    });
-    if let Err(e) = stored {
-        tracing::error!(run = rec.id, "cannot close the identification run: {e}");
-    }
     Ok(Json(out?))
 }
 
@@ -767,24 +737,24 @@ mod calibration {
             SessionState::Failed => RunState::Fault,
             SessionState::Cancelled => RunState::Aborted,
         };
-        let stored = runs.update(id, |r| {
-            if r.state.is_final() {
-                return;
-            }
-            r.state = state;
-            if state.is_final() {
-                r.finished_at = Some(crate::runs::now_rfc3339());
-            }
-            r.calibration_id = session.result.as_ref().map(|c| c.calibration_id.clone());
-            r.message.clone_from(&session.error);
-            r.result = Some(json!({
-                "session": session.id,
-                "step": session.step,
-                "steps": session.steps,
-                "readings_file": session.readings_file,
-                "calibration_file": session.result.as_ref().map(|c| c.calibration_file.clone()),
-            }));
+        let calibration_id = session.result.as_ref().map(|c| c.calibration_id.clone());
+        let result = json!({
+            "session": session.id,
+            "step": session.step,
+            "steps": session.steps,
+            "readings_file": session.readings_file,
+            "calibration_file": session.result.as_ref().map(|c| c.calibration_file.clone()),
         });
+        let record = |r: &mut RunRecord| {
+            r.calibration_id = calibration_id;
+            r.message.clone_from(&session.error);
+            r.result = Some(result);
+        };
+        let stored = if state.is_final() {
+            runs.finish(id, state, session.error.clone(), record)
+        } else {
+            runs.advance(id, state, record)
+        };
         if let Err(e) = stored {
             tracing::error!(run = id, "cannot store the calibration run: {e}");
         }
@@ -849,10 +819,7 @@ mod calibration {
         let mut session = session;
         let run = s
             .runs
-            .create_kind("calibration", None, |r| {
-                r.state = crate::runs::RunState::Running;
-                r.started_at = Some(crate::runs::now_rfc3339());
-            })
+            .begin("calibration", |_| {})
             .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
         session.run_id = Some(run.id);
         sync_run(&s.runs, &session);

@@ -478,13 +478,11 @@ impl Jobs {
             match j {
                 Job::Sequence { run, .. } => self.close_sequence(run, why),
                 Job::Recoat { run, .. } => {
-                    let _ = self.runs.update(run, |r| {
-                        if r.state == RunState::Queued {
-                            r.state = RunState::Aborted;
-                            r.finished_at = Some(now_rfc3339());
-                            r.message = Some(format!("{why} before it started"));
-                        }
-                    });
+                    let _ = self.runs.not_started(
+                        run,
+                        RunState::Aborted,
+                        format!("{why} before it started"),
+                    );
                 }
                 Job::Print { id } => {
                     let _ = self.change(id, |p| {
@@ -537,18 +535,16 @@ impl Jobs {
             Ok(_) => Some(self.wait_final(run).await),
             Err(e) => {
                 tracing::warn!(run, "queued run not started: {e}");
-                let _ = self.runs.update(run, |r| {
-                    r.state = RunState::Fault;
-                    r.finished_at = Some(now_rfc3339());
-                    r.message = Some(format!("not started: {e}"));
-                });
+                let _ = self
+                    .runs
+                    .not_started(run, RunState::Fault, format!("not started: {e}"));
                 None
             }
         }
     }
 
     async fn wait_final(&self, run: u64) -> RunRecord {
-        wait_final(&self.runs, &self.device, run).await
+        wait_final(&self.runs, run).await
     }
 
     async fn run_sequence(&self, run: u64, plan: &Plan) {
@@ -719,19 +715,16 @@ impl Jobs {
 
     /// Marks sequence run `run` `aborted` unless it has ended.
     fn close_sequence(&self, run: u64, why: &str) {
-        let _ = self.runs.update(run, |r| {
-            if !r.state.is_final() {
-                r.state = RunState::Aborted;
-                r.finished_at = Some(now_rfc3339());
-                r.message = Some(why.to_string());
+        let _ = self
+            .runs
+            .finish(run, RunState::Aborted, Some(why.to_string()), |r| {
                 if let Some(p) = r.result.as_mut() {
                     p["state"] = serde_json::json!(Phase::Aborted);
                     p["error"] = serde_json::json!(why);
                     p["prompt"] = serde_json::Value::Null;
                     p["current"] = serde_json::Value::Null;
                 }
-            }
-        });
+            });
     }
 
     /// Progress of the sequence being carried out, for the live stream.
@@ -853,15 +846,8 @@ impl Jobs {
 }
 
 /// Waits until run `run` is final and returns it.
-pub(crate) async fn wait_final(runs: &RunStore, device: &DeviceHandle, run: u64) -> RunRecord {
-    let mut status = device.watch();
-    loop {
-        if let Some(r) = runs.get(run).filter(|r| r.state.is_final()) {
-            return r;
-        }
-        tokio::select! {
-            _ = status.changed() => {}
-            _ = tokio::time::sleep(Duration::from_millis(50)) => {}
-        }
-    }
+pub(crate) async fn wait_final(runs: &RunStore, run: u64) -> RunRecord {
+    runs.wait_final(run)
+        .await
+        .unwrap_or_else(|| panic!("run {run} vanished from the store"))
 }

@@ -605,22 +605,15 @@ impl Runner<'_> {
             Phase::Aborted => RunState::Aborted,
             Phase::Interrupted => RunState::Interrupted,
         };
-        let mut open = true;
-        let r = self.runs.update(p.id, |r| {
-            if r.state.is_final() {
-                open = false;
-                return;
-            }
-            if r.started_at.is_none() {
-                r.started_at = Some(now_rfc3339());
-            }
-            r.state = state;
-            if state.is_final() {
-                r.finished_at = Some(now_rfc3339());
-                r.message = p.error.clone();
-            }
-            r.result = Some(serde_json::to_value(p).expect("progress serializes"));
-        });
+        let progress = serde_json::to_value(p).expect("progress serializes");
+        let r = if state.is_final() {
+            self.runs
+                .finish(p.id, state, p.error.clone(), |r| r.result = Some(progress))
+        } else {
+            self.runs
+                .advance(p.id, state, |r| r.result = Some(progress))
+        };
+        let open = !matches!(r, Ok(None));
         if let Err(e) = r {
             tracing::error!(sequence = p.id, "cannot store the sequence's progress: {e}");
         }
@@ -769,14 +762,14 @@ impl Runner<'_> {
                     .map_err(|e| show(&e))?;
                 let run = rec.id;
                 if let Err(e) = self.device.run_queued(run, *params).await {
-                    let _ = self.runs.update(run, |r| {
-                        r.state = RunState::Fault;
-                        r.finished_at = Some(now_rfc3339());
-                        r.message = Some(format!("not started: {e}"));
-                    });
+                    let _ = self.runs.not_started(
+                        run,
+                        RunState::Fault,
+                        format!("not started: {e}"),
+                    );
                     return Err(format!("run {run} not started: {e}"));
                 }
-                let r = crate::jobs::wait_final(self.runs, self.device, run).await;
+                let r = crate::jobs::wait_final(self.runs, run).await;
                 if r.state != RunState::Completed {
                     return Err(format!(
                         "run {run} ended {}: {}",

@@ -31,12 +31,16 @@ fn runs_page_newest_first_and_filter_by_kind_status_and_time() {
                 i if i % 10 == 0 => RunState::Collision,
                 _ => RunState::Completed,
             };
-            store.update(r.id, |r| r.state = state).unwrap();
+            if state.is_final() {
+                store.finish(r.id, state, None, |_| {}).unwrap();
+            } else {
+                store.start(r.id, |_| {}).unwrap();
+            }
         }
         for _ in 0..3 {
             let r = store.create_kind("calibration", None, |_| {}).unwrap();
             store
-                .update(r.id, |r| r.state = RunState::Completed)
+                .finish(r.id, RunState::Completed, None, |_| {})
                 .unwrap();
         }
     }

@@ -332,3 +332,40 @@ fn bad_files_are_refused_and_cancel_stop_and_shutdown_end_a_sequence_safely() {
     assert_eq!(state, "aborted");
     assert!(msg.contains("shut down"), "{msg}");
 }
+
+/// The identification step of a sequence and `POST /api/v1/blade/identify`
+/// leave the same record: a run of kind `identification`, completed, with
+/// the sweep's report as its result (issue 18).
+#[test]
+fn an_identify_step_records_the_same_run_as_the_http_request() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = Daemon::start(dir.path(), 40.0);
+    let r = post_toml(
+        &d,
+        "name = 'id'\n[[step]]\ndo = 'home'\n[[step]]\ndo = 'identify'",
+    );
+    assert_eq!(r.status(), 202, "{}", r.text().unwrap());
+    let id = r.json::<Value>().unwrap()["id"].as_u64().unwrap();
+    let p = follow(&d, id, Duration::from_secs(120));
+    assert_eq!(p["state"], "completed", "{p}");
+
+    let r = d.post_json("/api/v1/blade/identify", &json!({}));
+    assert_eq!(r.status(), 200, "{}", r.text().unwrap());
+
+    let runs = d.get_json("/api/v1/runs?kind=identification")["runs"].clone();
+    let runs = runs.as_array().unwrap();
+    assert_eq!(runs.len(), 2, "one run per identification: {runs:?}");
+    for run in runs {
+        assert_eq!(run["state"], "completed", "{run}");
+        assert!(run["started_at"].is_string() && run["finished_at"].is_string());
+        let result = &run["result"];
+        assert!(result["sweep_file"].is_string(), "{run}");
+        assert!(result["rows"].as_u64().unwrap() > 0, "{run}");
+    }
+    let keys = |r: &Value| {
+        let mut k: Vec<String> = r["result"].as_object().unwrap().keys().cloned().collect();
+        k.sort();
+        k
+    };
+    assert_eq!(keys(&runs[0]), keys(&runs[1]));
+}

@@ -70,12 +70,12 @@ where
         self.publish();
         let cal_id = self.force_model.id();
         let blade_model = self.blade.model().id.clone();
-        self.store(id, |r| {
-            r.state = RunState::Running;
-            r.started_at = Some(now_rfc3339());
+        if let Err(e) = self.runs.start(id, |r| {
             r.calibration_id = Some(cal_id);
             r.positioner_model_id = Some(blade_model);
-        });
+        }) {
+            tracing::error!("run {id}: {e}");
+        }
         let mut ctx = RunCtx {
             id,
             pass: None,
@@ -132,17 +132,16 @@ where
                 r.recorder_lost_samples + r.live_lost_samples,
             );
         }
-        self.store(id, |r| {
-            r.state = state;
-            r.finished_at = Some(now_rfc3339());
+        if let Err(e) = self.runs.finish(id, state, message, |r| {
             r.summary = Some(summary);
             r.lost_samples = lost;
             if recording.is_some() {
                 r.recording = recording;
             }
             r.piezo_range_v = Some(range);
-            r.message = message;
-        });
+        }) {
+            tracing::error!("run {id}: {e}");
+        }
         tracing::info!(run = id, ?state, "recoat ended");
         self.status.state = DaemonState::Idle;
         self.status.phase = None;

@@ -3,6 +3,43 @@
 
 use super::*;
 
+/// Stores an identification's outcome as its run (kind `identification`),
+/// the same whether it was asked for over HTTP or by a sequence; a refusal
+/// is a run that never started.
+pub(super) fn record_identification(
+    runs: &RunStore,
+    run: Option<u64>,
+    out: &Result<IdentifyReport, BladeError>,
+) {
+    let id = match run {
+        Some(id) => id,
+        None => match runs.begin("identification", |_| {}) {
+            Ok(r) => r.id,
+            Err(e) => {
+                tracing::error!("cannot store the identification run: {e}");
+                return;
+            }
+        },
+    };
+    let (state, message, result) = match out {
+        Ok(report) => (RunState::Completed, None, Some(serde_json::json!(report))),
+        Err(e) => {
+            let state = match e {
+                BladeError::Device(_) => RunState::Fault,
+                _ => RunState::Aborted,
+            };
+            let message = match e {
+                BladeError::Device(m) | BladeError::Stopped(m) => m.clone(),
+                other => format!("not started: {other}"),
+            };
+            (state, Some(message), None)
+        }
+    };
+    if let Err(e) = runs.finish(id, state, message, |r| r.result = result) {
+        tracing::error!(run = id, "cannot close the identification run: {e}");
+    }
+}
+
 impl<S, P, B, L> Task<S, P, B, L>
 where
     S: Stepper,
@@ -10,6 +47,23 @@ where
     B: BridgeInput,
     L: Platform,
 {
+    /// An identification as a run of its own in the history: begun, swept,
+    /// and ended with its outcome.
+    pub(super) async fn identify_run(&mut self) -> Result<IdentifyReport, BladeError> {
+        let run = match self.runs.begin("identification", |_| {}) {
+            Ok(r) => Some(r.id),
+            Err(e) => {
+                tracing::error!("cannot store the identification run: {e}");
+                None
+            }
+        };
+        let out = self.identify().await;
+        if let Some(id) = run {
+            record_identification(&self.runs, Some(id), &out);
+        }
+        out
+    }
+
     /// Drives both piezos through the identification sequence at home,
     /// reading the gauge (if fitted) after each step, and writes the sweep;
     /// with a gauge, also fits a model next to it.

@@ -25,7 +25,7 @@ use crate::blade::{Blade, BladeReport};
 use crate::config::Config;
 use crate::positioner::{SideVolts, Unreachable};
 use crate::recoat::RecoatParams;
-use crate::runs::{RunState, RunStore, now_rfc3339};
+use crate::runs::{RunState, RunStore};
 use crate::trace::ForceSummary;
 
 mod cycle;

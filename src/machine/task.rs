@@ -39,7 +39,7 @@ where
                     let _ = reply.send(r);
                 }
                 Some(Command::Identify { reply }) => {
-                    let r = self.identify().await;
+                    let r = self.identify_run().await;
                     if r.is_err() {
                         self.make_safe().await;
                     }
@@ -130,7 +130,9 @@ where
                     let _ = reply.send(Err(BladeError::Occupied(what)));
                 }
                 Ok(Command::Identify { reply }) => {
-                    let _ = reply.send(Err(BladeError::Occupied(what)));
+                    let r = Err(BladeError::Occupied(what));
+                    identify::record_identification(&self.runs, None, &r);
+                    let _ = reply.send(r);
                 }
                 Ok(Command::MeasureBridges { reply, .. }) => {
                     let _ = reply.send(Err(format!("the machine is busy: {what}")));
@@ -192,7 +194,9 @@ where
                     let _ = reply.send(Err(StartError::Busy(run)));
                 }
                 Ok(Command::Identify { reply }) => {
-                    let _ = reply.send(Err(BladeError::Busy(run)));
+                    let r = Err(BladeError::Busy(run));
+                    identify::record_identification(&self.runs, None, &r);
+                    let _ = reply.send(r);
                 }
                 Ok(Command::MeasureBridges { reply, .. }) => {
                     let _ = reply.send(Err(StartError::Busy(run).to_string()));

@@ -1,246 +1,21 @@
-//! Run records in an SQLite database, `DATA_DIR/recoater.db` (WAL mode,
-//! versioned migrations), with each run's files in `DATA_DIR/runs/<id>/`
-//! (`trace.csv`, `trace.json`, `raw.bin`).
-//!
-//! At start-up runs that a crash left `running` or `queued` become
-//! `interrupted`, their traces kept. Runs are never deleted.
+//! The SQLite side of the run store: schema and migrations, the records'
+//! rows, listings and the prints table.
 
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard};
-use std::time::SystemTime;
 
-use hal::piezo::PiezoVolts;
 use rusqlite::{Connection, OptionalExtension, params};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use crate::recoat::RecoatParams;
-use crate::trace::ForceSummary;
-
-/// Where a run stands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RunState {
-    /// Accepted, not started.
-    Queued,
-    /// In progress.
-    Running,
-    /// Finished normally.
-    Completed,
-    /// Stopped by an operator or by shutdown.
-    Aborted,
-    /// Ended by a device error.
-    Fault,
-    /// Ended because the link to the motion controller was lost.
-    Disconnected,
-    /// Stopped by the collision monitor.
-    Collision,
-    /// The daemon died while the run was in progress.
-    Interrupted,
-}
-
-impl RunState {
-    /// The run has ended.
-    pub fn is_final(self) -> bool {
-        !matches!(self, RunState::Queued | RunState::Running)
-    }
-}
-
-/// Durations of the phases of a recoat, device seconds.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-pub struct Timings {
-    /// Homing (0 if the axis was homed already).
-    pub homing_s: Option<f64>,
-    /// Platform, blade height and tare.
-    pub prepare_s: Option<f64>,
-    /// The recorded pass, from the start of the move to standstill.
-    pub pass_s: Option<f64>,
-    /// The return home.
-    pub return_s: Option<f64>,
-}
-
-/// Everything known about one run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RunRecord {
-    /// Run number.
-    pub id: u64,
-    /// What kind of run (`recoat`).
-    pub kind: String,
-    /// Where it stands.
-    pub state: RunState,
-    /// Recoat parameters (recoats and print layers).
-    pub params: Option<RecoatParams>,
-    /// The print this run is a layer of.
-    #[serde(default)]
-    pub print_id: Option<u64>,
-    /// Layer index within the print, from 0.
-    #[serde(default)]
-    pub layer: Option<u32>,
-    /// The sequence this run is a step of.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub sequence_id: Option<u64>,
-    /// When it was accepted (RFC 3339, UTC).
-    pub created_at: String,
-    /// When it started.
-    pub started_at: Option<String>,
-    /// When it ended.
-    pub finished_at: Option<String>,
-    /// Phase durations.
-    pub timings: Timings,
-    /// Piezo voltages used for the pass.
-    pub piezo_v: Option<PiezoVolts>,
-    /// Lowest and highest voltage commanded on either piezo during the run.
-    pub piezo_range_v: Option<[f64; 2]>,
-    /// Bridge offsets subtracted from the trace, µV.
-    pub tare_uv: Option<[f64; 4]>,
-    /// Force statistics of the trace.
-    pub summary: Option<ForceSummary>,
-    /// Bridge samples lost to overruns.
-    pub lost_samples: u64,
-    /// The force calibration used.
-    #[serde(default)]
-    pub calibration_id: Option<String>,
-    /// The positioner model used.
-    #[serde(default)]
-    pub positioner_model_id: Option<String>,
-    /// What the recording consumers received and missed.
-    #[serde(default)]
-    pub recording: Option<RecordingStats>,
-    /// What a non-recoat run produced (a calibration, a sweep file …).
-    #[serde(default)]
-    pub result: Option<serde_json::Value>,
-    /// The trace file, relative to the data directory.
-    pub trace_file: String,
-    /// Why the run ended if not `completed`.
-    pub message: Option<String>,
-}
-
-/// What the consumers of a pass's samples received and missed.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-pub struct RecordingStats {
-    /// Rows written to the trace.
-    pub trace_rows: u64,
-    /// Blocks written to the raw recording.
-    pub raw_blocks: u64,
-    /// Decimated samples the recorder missed (its queue was full).
-    pub recorder_lost_samples: u64,
-    /// Raw blocks the recorder missed.
-    pub recorder_lost_raw_blocks: u64,
-    /// Decimated samples dropped for slow live subscribers, summed over
-    /// subscribers.
-    pub live_lost_samples: u64,
-}
-
-/// Failure to store or read a run.
-#[derive(Debug, thiserror::Error)]
-pub enum StoreError {
-    /// The database file could not be used.
-    #[error("run database {path}: {source}")]
-    Db {
-        /// The database file.
-        path: PathBuf,
-        /// What SQLite said.
-        source: rusqlite::Error,
-    },
-    /// A file or directory of the store.
-    #[error("run store {path}: {source}")]
-    Io {
-        /// The path.
-        path: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
-    },
-    /// A record that cannot be read back.
-    #[error("run database {path}: run {id}: {message}")]
-    Corrupt {
-        /// The database file.
-        path: PathBuf,
-        /// The run.
-        id: u64,
-        /// What is wrong.
-        message: String,
-    },
-    /// No such run.
-    #[error("no run {0}")]
-    NotFound(u64),
-    /// The database was written by a newer version.
-    #[error(
-        "run database {path} has schema version {found}; this recoater knows up to {known}: use a newer recoater"
-    )]
-    TooNew {
-        /// The database file.
-        path: PathBuf,
-        /// Its version.
-        found: u32,
-        /// The newest this build knows.
-        known: u32,
-    },
-}
-
-/// The schema, one migration per version; `PRAGMA user_version` is the
-/// number applied. Never edit an entry: append a new one.
-const MIGRATIONS: &[&str] = &[
-    // 1: runs with their record as JSON and the columns queries filter on.
-    "CREATE TABLE runs (
-        id INTEGER PRIMARY KEY,
-        kind TEXT NOT NULL,
-        state TEXT NOT NULL,
-        created_at TEXT NOT NULL,
-        finished_at TEXT,
-        print_id INTEGER,
-        layer INTEGER,
-        calibration_id TEXT,
-        positioner_model_id TEXT,
-        trace_file TEXT NOT NULL,
-        record TEXT NOT NULL
-    );
-    CREATE INDEX runs_kind_state ON runs (kind, state, id);
-    CREATE INDEX runs_state ON runs (state, id);
-    CREATE INDEX runs_created ON runs (created_at);",
-    // 2: prints, their record as JSON.
-    "CREATE TABLE prints (
-        id INTEGER PRIMARY KEY,
-        state TEXT NOT NULL,
-        created_at TEXT NOT NULL,
-        record TEXT NOT NULL
-    );",
-    // 3: listing by kind alone walks the runs of that kind newest first;
-    // with only (kind, state, id) SQLite sorted every run of the kind to
-    // return a page (issue #7: 4 ms for 7,000 recoats, growing with them).
-    "CREATE INDEX runs_kind ON runs (kind, id);",
-];
-
-/// Filters of a run listing.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct RunQuery {
-    /// Only runs of this kind.
-    pub kind: Option<String>,
-    /// Only runs in this state.
-    pub state: Option<RunState>,
-    /// Only runs created at or after this time (RFC 3339, UTC).
-    pub since: Option<String>,
-    /// Only runs with ids below this (the cursor of the previous page).
-    pub before_id: Option<u64>,
-    /// Most runs returned.
-    pub limit: usize,
-}
+use super::*;
 
 /// The runs of this daemon.
 pub struct RunStore {
     data_dir: PathBuf,
     db_path: PathBuf,
     db: Mutex<Connection>,
-}
-
-/// The current time, RFC 3339 in UTC.
-pub fn now_rfc3339() -> String {
-    humantime::format_rfc3339_millis(SystemTime::now()).to_string()
-}
-
-fn state_name(s: RunState) -> String {
-    serde_json::to_value(s)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_string))
-        .expect("run states serialise as strings")
+    /// Counts runs that reached a final state: waiters watch it.
+    pub(super) ended: tokio::sync::watch::Sender<u64>,
 }
 
 impl RunStore {
@@ -290,6 +65,7 @@ impl RunStore {
             data_dir: data_dir.to_path_buf(),
             db_path,
             db: Mutex::new(conn),
+            ended: tokio::sync::watch::Sender::new(0),
         };
         if version == 0 {
             store.import_run_files()?;
@@ -307,7 +83,7 @@ impl RunStore {
                 .collect()
         };
         for id in stale {
-            store.update(id, |r| {
+            store.change(id, |r| {
                 r.state = RunState::Interrupted;
                 r.message = Some("the daemon stopped while this run was in progress".into());
             })?;
@@ -343,11 +119,11 @@ impl RunStore {
         Ok(())
     }
 
-    fn lock(&self) -> MutexGuard<'_, Connection> {
+    pub(super) fn lock(&self) -> MutexGuard<'_, Connection> {
         self.db.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    fn db_err(&self, source: rusqlite::Error) -> StoreError {
+    pub(super) fn db_err(&self, source: rusqlite::Error) -> StoreError {
         StoreError::Db {
             path: self.db_path.clone(),
             source,
@@ -374,7 +150,7 @@ impl RunStore {
         self.run_dir(id).join("trace.csv")
     }
 
-    fn write(&self, db: &Connection, rec: &RunRecord, insert: bool) -> Result<(), StoreError> {
+    pub(super) fn write(&self, db: &Connection, rec: &RunRecord, insert: bool) -> Result<(), StoreError> {
         let json = serde_json::to_string(rec).expect("records serialise");
         let sql = if insert {
             "INSERT INTO runs (id, kind, state, created_at, finished_at, print_id, layer,
@@ -405,86 +181,12 @@ impl RunStore {
         Ok(())
     }
 
-    fn insert(&self, rec: &RunRecord) -> Result<(), StoreError> {
+    pub(super) fn insert(&self, rec: &RunRecord) -> Result<(), StoreError> {
         let db = self.lock();
         self.write(&db, rec, true)
     }
 
-    /// Creates a queued run of `kind` and stores it.
-    ///
-    /// # Errors
-    /// Database or I/O errors; nothing is kept then.
-    pub fn create_kind(
-        &self,
-        kind: &str,
-        params: Option<RecoatParams>,
-        f: impl FnOnce(&mut RunRecord),
-    ) -> Result<RunRecord, StoreError> {
-        let mut db = self.lock();
-        let tx = db.transaction().map_err(|e| self.db_err(e))?;
-        let last: Option<i64> = tx
-            .query_row("SELECT MAX(id) FROM runs", [], |r| r.get(0))
-            .map_err(|e| self.db_err(e))?;
-        let id = last.map_or(1, |k| k as u64 + 1);
-        let mut rec = RunRecord {
-            id,
-            kind: kind.into(),
-            state: RunState::Queued,
-            params,
-            print_id: None,
-            layer: None,
-            sequence_id: None,
-            created_at: now_rfc3339(),
-            started_at: None,
-            finished_at: None,
-            timings: Timings::default(),
-            piezo_v: None,
-            piezo_range_v: None,
-            tare_uv: None,
-            summary: None,
-            lost_samples: 0,
-            calibration_id: None,
-            positioner_model_id: None,
-            recording: None,
-            result: None,
-            trace_file: format!("runs/{id}/trace.csv"),
-            message: None,
-        };
-        f(&mut rec);
-        let dir = self.run_dir(id);
-        std::fs::create_dir_all(&dir).map_err(|source| StoreError::Io {
-            path: dir.clone(),
-            source,
-        })?;
-        self.write(&tx, &rec, true)?;
-        tx.commit().map_err(|e| self.db_err(e))?;
-        Ok(rec)
-    }
-
-    /// Creates a queued recoat run and stores it.
-    ///
-    /// # Errors
-    /// Database or I/O errors; nothing is kept then.
-    pub fn create(&self, params: RecoatParams) -> Result<RunRecord, StoreError> {
-        self.create_kind("recoat", Some(params), |_| {})
-    }
-
-    /// Changes a run and stores the result.
-    ///
-    /// # Errors
-    /// Database errors; nothing changes then.
-    pub fn update(&self, id: u64, f: impl FnOnce(&mut RunRecord)) -> Result<RunRecord, StoreError> {
-        let mut db = self.lock();
-        let tx = db.transaction().map_err(|e| self.db_err(e))?;
-        let mut rec = self.read(&tx, id)?.ok_or(StoreError::NotFound(id))?;
-        f(&mut rec);
-        rec.id = id;
-        self.write(&tx, &rec, false)?;
-        tx.commit().map_err(|e| self.db_err(e))?;
-        Ok(rec)
-    }
-
-    fn read(&self, db: &Connection, id: u64) -> Result<Option<RunRecord>, StoreError> {
+    pub(super) fn read(&self, db: &Connection, id: u64) -> Result<Option<RunRecord>, StoreError> {
         let json: Option<String> = db
             .query_row("SELECT record FROM runs WHERE id = ?1", [id as i64], |r| {
                 r.get(0)
@@ -662,9 +364,9 @@ mod tests {
         {
             let s = RunStore::open(dir.path()).unwrap();
             let a = s.create(params()).unwrap();
-            s.update(a.id, |r| r.state = RunState::Completed).unwrap();
+            s.finish(a.id, RunState::Completed, None, |_| {}).unwrap();
             let b = s.create(params()).unwrap();
-            s.update(b.id, |r| r.state = RunState::Running).unwrap();
+            s.start(b.id, |_| {}).unwrap();
             assert_eq!((a.id, b.id), (1, 2));
         }
         let s = RunStore::open(dir.path()).unwrap();
@@ -768,7 +470,7 @@ mod tests {
         {
             let s = RunStore::open(dir.path()).unwrap();
             let r = s.create(params()).unwrap();
-            s.update(r.id, |r| r.state = RunState::Completed).unwrap();
+            s.finish(r.id, RunState::Completed, None, |_| {}).unwrap();
         }
         {
             // As version 2 left it.
@@ -794,7 +496,7 @@ mod tests {
         for i in 0..25 {
             let r = s.create(params()).unwrap();
             if i % 5 == 0 {
-                s.update(r.id, |r| r.state = RunState::Collision).unwrap();
+                s.finish(r.id, RunState::Collision, None, |_| {}).unwrap();
             }
         }
         s.create_kind("calibration", None, |_| {}).unwrap();
