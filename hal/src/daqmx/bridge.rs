@@ -52,32 +52,48 @@ pub struct BridgeSettings {
     pub buffer_samples: u64,
 }
 
+/// Why a physical channel list cannot be expanded; each case carries the
+/// entry at fault.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ChannelListError {
+    /// No `/` between a device and a channel.
+    #[error("`{0}` is not `device/channel`")]
+    NotDeviceChannel(String),
+    /// Nothing before the `/`.
+    #[error("`{0}` names no device")]
+    NoDevice(String),
+    /// The channel does not end in a number or a `N:M` range.
+    #[error("`{0}` is not `device/nameN` or `device/nameN:M`")]
+    NotNumbered(String),
+    /// A number with no name before it (`Dev1/7`).
+    #[error("`{0}` has no channel name before its number")]
+    NoName(String),
+}
+
 /// Expands a physical channel list (`Dev/ai0:3`, `Dev/ai0, Dev/ai1`) into
 /// single channel names.
 ///
 /// # Errors
-/// A message naming the entry that is not `device/nameN` or
-/// `device/nameN:M`.
-pub fn expand_channels(list: &str) -> Result<Vec<String>, String> {
+/// [`ChannelListError`] naming the first entry that is not `device/nameN`
+/// or `device/nameN:M`.
+pub fn expand_channels(list: &str) -> Result<Vec<String>, ChannelListError> {
     let mut out = Vec::new();
     for item in list.split(',').map(str::trim) {
         let Some((device, chan)) = item.rsplit_once('/') else {
-            return Err(format!("`{item}` is not `device/channel`"));
+            return Err(ChannelListError::NotDeviceChannel(item.into()));
         };
         if device.is_empty() {
-            return Err(format!("`{item}` names no device"));
+            return Err(ChannelListError::NoDevice(item.into()));
         }
         let prefix: String = chan.chars().take_while(|c| !c.is_ascii_digit()).collect();
         let (a, b) = chan[prefix.len()..]
             .split_once(':')
             .unwrap_or((&chan[prefix.len()..], &chan[prefix.len()..]));
         let (Ok(a), Ok(b)) = (a.parse::<u32>(), b.parse::<u32>()) else {
-            return Err(format!(
-                "`{item}` is not `device/nameN` or `device/nameN:M`"
-            ));
+            return Err(ChannelListError::NotNumbered(item.into()));
         };
         if prefix.is_empty() {
-            return Err(format!("`{item}` has no channel name before its number"));
+            return Err(ChannelListError::NoName(item.into()));
         }
         let range: Vec<u32> = if a <= b {
             (a..=b).collect()
@@ -160,7 +176,8 @@ impl DaqmxBridges {
         settings: BridgeSettings,
         clock: Clock,
     ) -> Result<Self, DaqmxError> {
-        let channels = expand_channels(&settings.channels).map_err(DaqmxError::Settings)?;
+        let channels =
+            expand_channels(&settings.channels).map_err(|e| DaqmxError::Settings(e.to_string()))?;
         if channels.len() != BRIDGES {
             return Err(DaqmxError::Settings(format!(
                 "`{}` names {} channels; the bridges need {BRIDGES} (normal left, normal right, shear left, shear right)",

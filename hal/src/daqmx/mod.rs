@@ -39,7 +39,8 @@ mod library;
 mod piezo;
 
 pub use bridge::{
-    BridgeSettings, BridgeType, DaqmxBridges, bridge_uv, expand_channels, lost_samples,
+    BridgeSettings, BridgeType, ChannelListError, DaqmxBridges, bridge_uv, expand_channels,
+    lost_samples,
 };
 pub use error::{CodeClass, DaqmxError, INSTALL_HINT, classify, codes};
 pub use library::{DEFAULT_LIBRARIES, Daqmx, candidates};
