@@ -225,13 +225,13 @@ async fn discrepancy(
     })
     .await
     .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
-    r.map(Json).map_err(|f| {
-        let status = if f.code == 2 {
+    r.map(Json).map_err(|e| {
+        let status = if e.is_bad_input() {
             StatusCode::UNPROCESSABLE_ENTITY
         } else {
             StatusCode::INTERNAL_SERVER_ERROR
         };
-        ApiError::new(status, f.message)
+        ApiError::new(status, e.to_string())
     })
 }
 

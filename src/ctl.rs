@@ -440,7 +440,8 @@ pub fn discrepancy(
 ) -> Result<String, Failure> {
     let body = match input {
         DiscrepancyInput::Dataset(dir) => {
-            let inline = crate::discrepancy::read_inline(dir).map_err(|f| (f.code, f.message))?;
+            let inline = crate::discrepancy::read_inline(dir)
+                .map_err(|e| (if e.is_bad_input() { 2 } else { 1 }, e.to_string()))?;
             json!({"dataset": inline, "seed": seed})
         }
         DiscrepancyInput::Runs(ids) => json!({"runs": ids, "seed": seed}),

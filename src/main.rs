@@ -510,7 +510,8 @@ fn main() -> ExitCode {
     }
     if let Cmd::Discrepancy { dataset, out, seed } = &cli.command {
         return finish(
-            recoater::discrepancy::run_cmd(dataset, out, *seed).map_err(|f| (f.code, f.message)),
+            recoater::discrepancy::run_cmd(dataset, out, *seed)
+                .map_err(|e| (if e.is_bad_input() { 2 } else { 1 }, e.to_string())),
         );
     }
     if let Cmd::Token { command } = &cli.command {

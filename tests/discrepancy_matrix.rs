@@ -336,7 +336,7 @@ fn worked_examples() {
         std::fs::create_dir_all(&data).unwrap();
         t.write(&data, 8).unwrap();
         let msg = recoater::discrepancy::run_cmd(&data, &root.join(name).join("report"), 8)
-            .map_err(|f| f.message)
+            .map_err(|e| e.to_string())
             .unwrap();
         println!("{msg}");
     }

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use serde_json::{Map, Value, json};
 
-use super::{Analysis, Dataset, Estimate, PlotUnits, Problem, Verdict};
+use super::{Analysis, Dataset, Error, Estimate, PlotUnits, Problem, Verdict};
 
 fn params_json(ps: &[(&'static str, Estimate)]) -> Value {
     let mut m = Map::new();
@@ -139,16 +139,17 @@ fn residual_chart<'a, 'b>(
 /// (bottom) of `idx`.
 ///
 /// # Errors
-/// A message when no font is found or the SVG cannot be written.
+/// [`Error::Font`] when no font is found, [`Error::Plot`] when the SVG
+/// cannot be drawn or written.
 pub fn plot(
     p: &Problem,
     a: &Analysis,
     title: &str,
     idx: &[usize],
     out: &Path,
-) -> Result<(), String> {
+) -> Result<(), Error> {
     use plotters::prelude::*;
-    crate::plot::register_font()?;
+    crate::plot::register_font().map_err(|e| Error::Font(e.to_string()))?;
     let xs: Vec<f64> = idx.iter().map(|&i| p.plot_x[i]).collect();
     let meas: Vec<f64> = idx.iter().map(|&i| p.y[i]).collect();
     let before: Vec<f64> = idx.iter().map(|&i| p.y[i] - a.resid_before[i]).collect();
@@ -212,7 +213,10 @@ pub fn plot(
         root.present()?;
         Ok(())
     };
-    draw().map_err(|e| format!("{}: {e}", out.display()))
+    draw().map_err(|e| Error::Plot {
+        path: out.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 /// Draws every run as a column in physical units: the measured replicates
@@ -221,10 +225,11 @@ pub fn plot(
 /// (bottom). Held-out runs are named so on the axis.
 ///
 /// # Errors
-/// A message when no font is found or the SVG cannot be written.
-pub fn plot_runs(p: &Problem, a: &Analysis, disp: &PlotUnits, out: &Path) -> Result<(), String> {
+/// [`Error::Font`] when no font is found, [`Error::Plot`] when the SVG
+/// cannot be drawn or written.
+pub fn plot_runs(p: &Problem, a: &Analysis, disp: &PlotUnits, out: &Path) -> Result<(), Error> {
     use plotters::prelude::*;
-    crate::plot::register_font()?;
+    crate::plot::register_font().map_err(|e| Error::Font(e.to_string()))?;
     let n = p.y.len();
     let phys = |i: usize, v: f64| disp.offset[i] + disp.scale[i] * v;
     let meas: Vec<f64> = (0..n).map(|i| phys(i, p.y[i])).collect();
@@ -329,7 +334,10 @@ pub fn plot_runs(p: &Problem, a: &Analysis, disp: &PlotUnits, out: &Path) -> Res
         root.present()?;
         Ok(())
     };
-    draw().map_err(|e| format!("{}: {e}", out.display()))
+    draw().map_err(|e| Error::Plot {
+        path: out.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 fn fmt_params(ps: &[(&'static str, Estimate)]) -> String {
@@ -488,12 +496,12 @@ pub fn markdown(
 /// Writes report.json, report.md and fit.svg into `out`.
 ///
 /// # Errors
-/// A message for an I/O failure or a missing font.
-pub fn write(d: &Dataset, p: &Problem, a: &Analysis, out: &Path) -> Result<(), String> {
-    let io = |f: &Path, e: std::io::Error| format!("{}: {e}", f.display());
+/// [`Error::Io`] or [`Error::Json`] for report.json or report.md; the
+/// plot's errors.
+pub fn write(d: &Dataset, p: &Problem, a: &Analysis, out: &Path) -> Result<(), Error> {
     let j = out.join("report.json");
-    let text = serde_json::to_string_pretty(&json(p, a)).map_err(|e| e.to_string())?;
-    std::fs::write(&j, text + "\n").map_err(|e| io(&j, e))?;
+    let text = serde_json::to_string_pretty(&json(p, a))?;
+    std::fs::write(&j, text + "\n").map_err(|e| Error::io(&j, e))?;
     let plot_what = if let Some(disp) = &p.display {
         plot_runs(p, a, disp, &out.join("fit.svg"))?;
         "Every measured condition, held-out ones marked: measured, base model and model with the effects added (top); residuals (bottom, orange before, blue after)".to_string()
@@ -511,6 +519,6 @@ pub fn write(d: &Dataset, p: &Problem, a: &Analysis, out: &Path) -> Result<(), S
         )
     };
     let m = out.join("report.md");
-    std::fs::write(&m, markdown(d, p, a, "fit.svg", &plot_what)).map_err(|e| io(&m, e))?;
+    std::fs::write(&m, markdown(d, p, a, "fit.svg", &plot_what)).map_err(|e| Error::io(&m, e))?;
     Ok(())
 }
