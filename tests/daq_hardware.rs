@@ -14,8 +14,8 @@ use std::time::{Duration, Instant};
 
 use common::{Daemon, Trace};
 use serde_json::{Value, json};
-use sim_hal::daqmx_standin;
 use sim_hal::{SimMachine, SimParams};
+use test_support::daqmx_standin;
 
 /// A stand-in DAQ, an emulated TinyG and a configuration naming both
 /// (`common::HardwareRig` over a short axis and a short tare).

@@ -8,7 +8,6 @@
 //! [`hal::Clock`] that may run faster than wall time.
 #![warn(missing_docs)]
 
-pub mod daqmx_standin;
 pub mod flexure;
 pub mod hysteresis;
 pub mod motion;

@@ -16,7 +16,7 @@ use hal::daqmx::{
 };
 use hal::piezo::{self, PiezoLimits, PiezoOutput, PiezoVolts};
 use serde_json::Value;
-use sim_hal::daqmx_standin;
+use test_support::daqmx_standin;
 
 const LIMITS: PiezoLimits = PiezoLimits {
     min_v: 0.0,

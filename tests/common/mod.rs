@@ -61,7 +61,7 @@ pub struct HardwareRig {
 impl HardwareRig {
     pub fn new(config: &Path) -> Self {
         let dir = tempfile::tempdir().unwrap();
-        let lib = sim_hal::daqmx_standin::install(&dir.path().join("daq")).unwrap();
+        let lib = test_support::daqmx_standin::install(&dir.path().join("daq")).unwrap();
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .enable_all()
@@ -282,7 +282,7 @@ impl Daemon {
             // The devices open after the address is printed: wait until the
             // daemon has created its output task in the stand-in library.
             let t0 = Instant::now();
-            while !sim_hal::daqmx_standin::calls(&r.dir.path().join("daq"))
+            while !test_support::daqmx_standin::calls(&r.dir.path().join("daq"))
                 .unwrap_or_default()
                 .iter()
                 .any(|c| c["call"] == "DAQmxCreateAOVoltageChan")

@@ -5,7 +5,7 @@
 //! so the project builds and its tests run on machines without NI-DAQmx;
 //! the daemon fails at start, naming the library and how to install it,
 //! when the hardware backend is chosen there. Tests load a stand-in
-//! library with the same functions (`sim-hal/daqmx-standin`) through the
+//! library with the same functions (`test-support/daqmx-standin`) through the
 //! same path.
 //!
 //! Every failing call becomes a [`DaqmxError::Driver`] with the DAQmx

@@ -1,4 +1,4 @@
-//! The NI-DAQmx stand-in library (`sim-hal/daqmx-standin`) for tests: builds
+//! The NI-DAQmx stand-in library (`test-support/daqmx-standin`) for tests: builds
 //! it, installs copies of it, reads the calls it recorded and writes its
 //! control file.
 //!
