@@ -23,4 +23,4 @@ mod params;
 pub use devices::{SimBridges, SimGauge, SimPiezo, SimPlatform, SimStepper};
 pub use error::SimError;
 pub use machine::{ExternalLoad, PlantSnapshot, SimMachine};
-pub use params::{MachineSpec, SimParams, SimStepperKind};
+pub use params::{MachineSpec, SimParamError, SimParams, SimStepperKind};
