@@ -339,7 +339,7 @@ fn bad_files_are_refused_and_cancel_stop_and_shutdown_end_a_sequence_safely() {
 #[test]
 fn an_identify_step_records_the_same_run_as_the_http_request() {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 40.0);
+    let d = Daemon::start(dir.path(), 400.0);
     let r = post_toml(
         &d,
         "name = 'id'\n[[step]]\ndo = 'home'\n[[step]]\ndo = 'identify'",
