@@ -178,14 +178,12 @@ impl Blade {
             commanded_height_um: self.commanded.map(|c| c.0),
             commanded_tilt_um: self.commanded.map_or(0.0, |c| c.1),
         };
-        let tmp = self.state_file.with_extension("json.tmp");
         let text = serde_json::to_string(&p).expect("state serializes");
-        if let Err(e) =
-            std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, &self.state_file))
-        {
+        if let Err(e) = crate::fsutil::write_atomic(&self.state_file, text.as_bytes()) {
             tracing::error!(
-                "cannot save the positioner state to {}: {e}",
-                self.state_file.display()
+                "cannot save the positioner state to {}: {}",
+                self.state_file.display(),
+                e.source
             );
         }
     }

@@ -208,10 +208,7 @@ pub fn trace(c: &Client, id: u64, out: &Path) -> Result<String, Failure> {
     if !status.is_success() {
         return Err((1, format!("{status}: {}", String::from_utf8_lossy(&bytes))));
     }
-    let tmp = out.with_extension("part");
-    std::fs::write(&tmp, &bytes)
-        .and_then(|()| std::fs::rename(&tmp, out))
-        .map_err(|e| (1, format!("{}: {e}", out.display())))?;
+    crate::fsutil::write_atomic(out, &bytes).map_err(|e| (1, e.to_string()))?;
     let rows = bytes
         .iter()
         .filter(|b| **b == b'\n')

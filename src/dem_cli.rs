@@ -317,23 +317,12 @@ struct ReposeReport<'a> {
     params: &'a ReposeParams,
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same
-/// directory, so a reader never sees a partial file.
+/// Writes `bytes` to `path` atomically; exit code 1 when it cannot.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Failure> {
-    let fail = |e: std::io::Error| Failure {
+    crate::fsutil::write_atomic(path, bytes).map_err(|e| Failure {
         code: 1,
-        message: format!("{}: {e}", path.display()),
-    };
-    let name = path
-        .file_name()
-        .map_or_else(Default::default, |n| n.to_string_lossy());
-    let tmp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes)
-        .and_then(|()| std::fs::rename(&tmp, path))
-        .map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            fail(e)
-        })
+        message: e.to_string(),
+    })
 }
 
 pub(crate) fn create_dir(dir: &Path) -> Result<(), Failure> {

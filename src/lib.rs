@@ -14,6 +14,7 @@ pub mod dem_cli;
 pub mod device;
 pub mod discrepancy;
 pub mod force;
+pub mod fsutil;
 pub mod jobs;
 pub mod metrics;
 pub mod plot;

@@ -317,10 +317,7 @@ fn force_cmd(cmd: &ForceCmd) -> Result<String, (u8, String)> {
             let sources = cal.iter().map(|p| p.display().to_string()).collect();
             let c = Calibration::fit(&points, sources).map_err(|e| (2, e.to_string()))?;
             let json = serde_json::to_string_pretty(&c).expect("calibrations serialize");
-            let tmp = out.with_extension("tmp");
-            std::fs::write(&tmp, json)
-                .and_then(|_| std::fs::rename(&tmp, out))
-                .map_err(|e| (1, format!("{}: {e}", out.display())))?;
+            recoater::fsutil::write_atomic(out, json.as_bytes()).map_err(|e| (1, e.to_string()))?;
             Ok(format!(
                 "calibration {}: condition number {:.1}; residual RMS {:.3} % of full scale (worst bridge)",
                 c.id,

@@ -106,18 +106,15 @@ pub fn apply(cal: &Calibration, input: &Path, out: &Path) -> Result<usize, FileE
         rows.push(cal.apply(uv));
     }
     let io = |e: std::io::Error| err(out, 0, "-", e.to_string());
-    let tmp = out.with_extension("csv.tmp");
-    {
-        let mut w = csv::Writer::from_path(&tmp).map_err(|e| io(e.into()))?;
-        w.write_record(["fx_n", "fz_n", "position"])
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["fx_n", "fz_n", "position"])
+        .map_err(|e| io(e.into()))?;
+    for l in &rows {
+        let p = l.position.map_or(String::new(), |p| format!("{p:.5}"));
+        w.write_record([format!("{:.6}", l.fx_n), format!("{:.6}", l.fz_n), p])
             .map_err(|e| io(e.into()))?;
-        for l in &rows {
-            let p = l.position.map_or(String::new(), |p| format!("{p:.5}"));
-            w.write_record([format!("{:.6}", l.fx_n), format!("{:.6}", l.fz_n), p])
-                .map_err(|e| io(e.into()))?;
-        }
-        w.flush().map_err(io)?;
     }
-    std::fs::rename(&tmp, out).map_err(io)?;
+    let bytes = w.into_inner().map_err(|e| io(e.into_error()))?;
+    crate::fsutil::write_atomic(out, &bytes).map_err(|e| io(e.source))?;
     Ok(rows.len())
 }

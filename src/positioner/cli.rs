@@ -29,12 +29,6 @@ fn other(message: impl ToString) -> Failure {
     }
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
-}
-
 /// Reads a model file.
 ///
 /// # Errors
@@ -73,7 +67,7 @@ pub fn fit_cmd(sweeps: &[PathBuf], out: &Path) -> Result<String, Failure> {
     }
     let model = eval::fit_model(&rows, fit::DEFAULT_GRID);
     let json = serde_json::to_string_pretty(&model).expect("models serialize");
-    write_atomic(out, json.as_bytes()).map_err(|e| other(format!("{}: {e}", out.display())))?;
+    crate::fsutil::write_atomic(out, json.as_bytes()).map_err(other)?;
     Ok(format!(
         "model {}: {} samples; left RMS {:.3} µm max {:.3} µm; right RMS {:.3} µm max {:.3} µm",
         model.id,

@@ -234,26 +234,22 @@ pub fn read_targets(file: &Path) -> Result<Vec<(u64, f64, f64)>, FileError> {
     Ok(out)
 }
 
-/// Writes `PLAN.csv` through a temporary file, so a failed run leaves no
-/// partial plan.
+/// Writes `PLAN.csv` atomically, so a failed run leaves no partial plan.
 ///
 /// # Errors
 /// I/O errors.
 pub fn write_plan(file: &Path, rows: &[(usize, SideVolts)]) -> std::io::Result<()> {
-    let tmp = file.with_extension("csv.tmp");
-    {
-        let mut w = csv::Writer::from_path(&tmp)?;
-        w.write_record(["target_index", "left_v", "right_v"])?;
-        for (i, v) in rows {
-            w.write_record([
-                i.to_string(),
-                format!("{:.6}", v.left_v),
-                format!("{:.6}", v.right_v),
-            ])?;
-        }
-        w.flush()?;
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["target_index", "left_v", "right_v"])?;
+    for (i, v) in rows {
+        w.write_record([
+            i.to_string(),
+            format!("{:.6}", v.left_v),
+            format!("{:.6}", v.right_v),
+        ])?;
     }
-    std::fs::rename(&tmp, file)
+    let bytes = w.into_inner().map_err(|e| e.into_error())?;
+    crate::fsutil::write_atomic(file, &bytes).map_err(|e| e.source)
 }
 
 /// Writes a sweep file (used to record simulated sweeps).
@@ -261,22 +257,19 @@ pub fn write_plan(file: &Path, rows: &[(usize, SideVolts)]) -> std::io::Result<(
 /// # Errors
 /// I/O errors.
 pub fn write_sweep(file: &Path, rows: &[SweepRow]) -> std::io::Result<()> {
-    let tmp = file.with_extension("csv.tmp");
-    {
-        let mut w = csv::Writer::from_path(&tmp)?;
-        w.write_record(["t_s", "left_v", "right_v", "left_um", "right_um"])?;
-        for r in rows {
-            w.write_record([
-                format!("{:.4}", r.t_s),
-                format!("{:.5}", r.left_v),
-                format!("{:.5}", r.right_v),
-                format!("{:.4}", r.left_um),
-                format!("{:.4}", r.right_um),
-            ])?;
-        }
-        w.flush()?;
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["t_s", "left_v", "right_v", "left_um", "right_um"])?;
+    for r in rows {
+        w.write_record([
+            format!("{:.4}", r.t_s),
+            format!("{:.5}", r.left_v),
+            format!("{:.5}", r.right_v),
+            format!("{:.4}", r.left_um),
+            format!("{:.4}", r.right_um),
+        ])?;
     }
-    std::fs::rename(&tmp, file)
+    let bytes = w.into_inner().map_err(|e| e.into_error())?;
+    crate::fsutil::write_atomic(file, &bytes).map_err(|e| e.source)
 }
 
 #[cfg(test)]
