@@ -86,7 +86,7 @@ impl Blade {
     /// A message naming the model file if it cannot be used.
     pub fn load(config: &Config, data_dir: &Path) -> Result<Self, String> {
         let model = match &config.positioner.model_file {
-            Some(f) => crate::positioner::cli::load_model(f).map_err(|e| e.message)?,
+            Some(f) => crate::positioner::files::read_model(f).map_err(|e| e.to_string())?,
             None => linear_model(config),
         };
         let state_file = data_dir.join("positioner-state.json");

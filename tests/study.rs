@@ -344,8 +344,7 @@ fn the_shipped_studies_are_valid() {
         ("layer-thickness.toml", 140),
         ("velocity.toml", 120),
     ] {
-        let s = recoater::study::Study::load(&dir.join(file))
-            .unwrap_or_else(|f| panic!("{}", f.message));
+        let s = recoater::study::Study::load(&dir.join(file)).unwrap_or_else(|f| panic!("{f}"));
         assert_eq!(s.tasks().unwrap().len(), tasks, "{file}");
     }
 }

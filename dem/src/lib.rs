@@ -9,7 +9,8 @@
 //! integrator ([`system`]), bed measures ([`metrics`]), and the scenarios
 //! built from them: spreading ([`run_recoat`]) and angle of repose
 //! ([`run_repose`]), with the helpers the validation setups share
-//! ([`scenario`]). All quantities inside are SI; the parameter structs use
+//! ([`scenario`]), and both as people set them up: [`Settings`] checked
+//! into one [`Scenario`] ([`setup`]). All quantities inside are SI; the parameter structs use
 //! the machine's units (µm, mm/s) and say so in their names.
 //!
 //! Results are deterministic for a seed and do not depend on the number of
@@ -24,6 +25,7 @@ pub mod psd;
 pub mod recoat;
 pub mod repose;
 pub mod scenario;
+pub mod setup;
 pub mod system;
 
 pub use contact::{ContactParams, GAMMA0_J_M2, NormalLaw};
@@ -33,4 +35,8 @@ pub use recoat::{
 };
 pub use repose::{ReposeParams, ReposeResult, run_repose};
 pub use scenario::{Numerics, ParamError, Phase, Progress};
+pub use setup::{
+    Outcome, PowderSettings, RecoatReport, RecoatSettings, Report, ReposeReport, ReposeSettings,
+    Scenario, ScenarioKind, SettingError, Settings,
+};
 pub use system::{SimConfig, Simulation, StageTimes};

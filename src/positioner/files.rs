@@ -30,6 +30,57 @@ pub(crate) fn err(file: &Path, line: u64, column: &str, message: impl Into<Strin
     }
 }
 
+/// A model file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelFileError {
+    /// It cannot be read.
+    #[error("{}: cannot read: {source}", path.display())]
+    Read {
+        /// The model file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// It is not the JSON of a model.
+    #[error("{}:{}: column {}: not a positioner model: {source}", path.display(), source.line(), source.column())]
+    Parse {
+        /// The model file.
+        path: PathBuf,
+        /// Where and why.
+        source: serde_json::Error,
+    },
+    /// Its grids do not match their sizes.
+    #[error("{}: inconsistent model grid", path.display())]
+    Grid {
+        /// The model file.
+        path: PathBuf,
+    },
+}
+
+/// Reads a model file (as `positioner fit` writes it) and checks that its
+/// grids are whole.
+///
+/// # Errors
+/// A [`ModelFileError`] naming the file.
+pub fn read_model(path: &Path) -> Result<super::PositionerModel, ModelFileError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ModelFileError::Read {
+        path: path.into(),
+        source,
+    })?;
+    let m: super::PositionerModel =
+        serde_json::from_str(&text).map_err(|source| ModelFileError::Parse {
+            path: path.into(),
+            source,
+        })?;
+    for side in [&m.left, &m.right] {
+        let n = super::model::hysterons(side.k);
+        if side.k == 0 || side.weights_um.len() != n || side.state.len() != n {
+            return Err(ModelFileError::Grid { path: path.into() });
+        }
+    }
+    Ok(m)
+}
+
 /// One sweep sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SweepRow {

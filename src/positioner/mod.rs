@@ -2,7 +2,6 @@
 //! sides, their identification from sweeps, planning of voltages for target
 //! heights (level or tilted), and the sweep/target/plan file formats.
 
-pub mod cli;
 pub mod eval;
 pub mod files;
 pub mod fit;

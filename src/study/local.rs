@@ -9,8 +9,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use super::{Study, Task, error_path, result_path};
-use crate::dem_cli::{Failure, create_dir};
+use super::run::create_dir;
+use super::{Study, StudyError, Task, error_path, result_path};
 
 /// Set by the signal handler; the pool checks it between polls.
 fn stop_flag() -> Arc<AtomicBool> {
@@ -30,18 +30,18 @@ fn stop_flag() -> Arc<AtomicBool> {
 /// study's DEM threads). Returns why it stopped early, if it did.
 ///
 /// # Errors
-/// Exit code 1 when a task process cannot be started.
+/// A [`StudyError`] when a task process cannot be started.
 pub fn run(
     dir: &Path,
     study: &Study,
     todo: &[Task],
     jobs: Option<usize>,
-) -> Result<Option<String>, Failure> {
+) -> Result<Option<String>, StudyError> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let jobs = jobs.unwrap_or(cores / study.threads).max(1);
-    let exe = std::env::current_exe().map_err(|e| Failure {
-        code: 1,
-        message: format!("cannot find the recoater binary: {e}"),
+    let exe = std::env::current_exe().map_err(|source| StudyError::Binary {
+        context: "cannot find the recoater binary",
+        source,
     })?;
     let logs = dir.join("logs");
     create_dir(&logs)?;
@@ -58,29 +58,22 @@ pub fn run(
     let mut queue = todo.iter();
     let mut running: Vec<(usize, Child)> = Vec::new();
     let (mut done, mut failed) = (0usize, 0usize);
-    let spawn = |t: &Task| -> Result<Child, Failure> {
-        let log =
-            std::fs::File::create(logs.join(format!("task-{:06}.log", t.id))).map_err(|e| {
-                Failure {
-                    code: 1,
-                    message: format!("{}: {e}", logs.display()),
-                }
-            })?;
+    let spawn = |t: &Task| -> Result<Child, StudyError> {
+        let log = std::fs::File::create(logs.join(format!("task-{:06}.log", t.id))).map_err(
+            |source| StudyError::Io {
+                path: logs.clone(),
+                source,
+            },
+        )?;
         Command::new(&exe)
             .args(["dem", "sweep-task", "--dir"])
             .arg(dir)
             .args(["--task", &t.id.to_string()])
             .stdin(Stdio::null())
-            .stdout(log.try_clone().map_err(|e| Failure {
-                code: 1,
-                message: e.to_string(),
-            })?)
+            .stdout(log.try_clone().map_err(StudyError::Log)?)
             .stderr(log)
             .spawn()
-            .map_err(|e| Failure {
-                code: 1,
-                message: format!("cannot start a task process: {e}"),
-            })
+            .map_err(StudyError::Spawn)
     };
     let mut interrupted = None;
     loop {

@@ -12,27 +12,47 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use super::{Study, Task, error_path, result_path};
-use crate::dem_cli::{Failure, bad, create_dir, write_atomic};
+use super::run::create_dir;
+use super::{Study, StudyError, Task, error_path, result_path};
+use crate::fsutil::write_atomic;
 
-fn fail(message: String) -> Failure {
-    Failure { code: 1, message }
+/// A Slurm command that did not do its job.
+#[derive(Debug, thiserror::Error)]
+pub enum SlurmError {
+    /// The command cannot be started.
+    #[error("`{command}` cannot run ({source}): is Slurm installed here?")]
+    Missing {
+        /// The command (`sbatch`).
+        command: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The command ran and failed.
+    #[error("`{command}` failed: {stderr}")]
+    Failed {
+        /// The command line.
+        command: String,
+        /// What it said on stderr.
+        stderr: String,
+    },
 }
 
-/// Runs a Slurm command; its stdout, or a message with its stderr.
-fn slurm(cmd: &str, args: &[&str]) -> Result<String, String> {
+/// Runs a Slurm command; its stdout.
+fn slurm(cmd: &str, args: &[&str]) -> Result<String, SlurmError> {
     let out = Command::new(cmd)
         .args(args)
         .output()
-        .map_err(|e| format!("`{cmd}` cannot run ({e}): is Slurm installed here?"))?;
+        .map_err(|source| SlurmError::Missing {
+            command: cmd.into(),
+            source,
+        })?;
     if out.status.success() {
         Ok(String::from_utf8_lossy(&out.stdout).into_owned())
     } else {
-        Err(format!(
-            "`{cmd} {}` failed: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr).trim()
-        ))
+        Err(SlurmError::Failed {
+            command: format!("{cmd} {}", args.join(" ")),
+            stderr: String::from_utf8_lossy(&out.stderr).trim().to_string(),
+        })
     }
 }
 
@@ -94,7 +114,7 @@ pub fn script(dir: &Path, study: &Study, ids: &[usize], exe: &Path) -> String {
 }
 
 /// The array tasks still in the queue, by task number, with their state.
-fn queued(job: &str) -> Result<BTreeMap<usize, String>, String> {
+fn queued(job: &str) -> Result<BTreeMap<usize, String>, SlurmError> {
     // `%K` is the array index; a pending range shows as `3-5`.
     let text = slurm("squeue", &["-h", "-r", "-j", job, "-o", "%K %T"])?;
     let mut out = BTreeMap::new();
@@ -144,15 +164,19 @@ fn log_tail(path: &Path, lines: usize) -> String {
 /// when tasks ended without a result.
 ///
 /// # Errors
-/// Exit code 1 when Slurm refuses the job or cannot be reached.
-pub fn run(dir: &Path, study: &Study, todo: &[Task]) -> Result<Option<String>, Failure> {
+/// A [`StudyError`] when Slurm refuses the job or cannot be reached.
+pub fn run(dir: &Path, study: &Study, todo: &[Task]) -> Result<Option<String>, StudyError> {
     if todo.is_empty() {
         return Ok(None);
     }
-    let dir = dir
-        .canonicalize()
-        .map_err(|e| fail(format!("{}: {e}", dir.display())))?;
-    let exe = std::env::current_exe().map_err(|e| fail(format!("the recoater binary: {e}")))?;
+    let dir = dir.canonicalize().map_err(|source| StudyError::Io {
+        path: dir.into(),
+        source,
+    })?;
+    let exe = std::env::current_exe().map_err(|source| StudyError::Binary {
+        context: "the recoater binary",
+        source,
+    })?;
     let sdir = dir.join("slurm");
     create_dir(&sdir.join("logs"))?;
     let ids: Vec<usize> = todo.iter().map(|t| t.id).collect();
@@ -161,15 +185,14 @@ pub fn run(dir: &Path, study: &Study, todo: &[Task]) -> Result<Option<String>, F
     }
     let batch = sdir.join("study.sbatch");
     write_atomic(&batch, script(&dir, study, &ids, &exe).as_bytes())?;
-    let job = slurm("sbatch", &["--parsable", &batch.display().to_string()])
-        .map_err(fail)?
+    let job = slurm("sbatch", &["--parsable", &batch.display().to_string()])?
         .trim()
         .split(';')
         .next()
         .unwrap_or("")
         .to_string();
     if job.is_empty() {
-        return Err(bad("sbatch gave no job id"));
+        return Err(StudyError::NoJobId);
     }
     let mut jobs: Vec<String> = std::fs::read_to_string(sdir.join("jobs.txt"))
         .map(|t| t.lines().map(str::to_string).collect())
@@ -185,7 +208,7 @@ pub fn run(dir: &Path, study: &Study, todo: &[Task]) -> Result<Option<String>, F
     let poll = Duration::from_secs_f64(study.slurm.poll_s.max(0.2));
     let mut last = String::new();
     loop {
-        let q = queued(&job).map_err(fail)?;
+        let q = queued(&job)?;
         let done = ids
             .iter()
             .filter(|&&i| result_path(&dir, i).exists())

@@ -1,66 +1,89 @@
-//! The `recoater positioner …` commands: fit, plan, simulate and plot.
+//! `recoater positioner …`: fit, plan, simulate and plot.
 //! Errors carry the exit code: 2 for bad input files or targets, 1 for
 //! anything else.
 
 use std::path::{Path, PathBuf};
 
-use super::files::{self, SweepRow};
-use super::{PositionerModel, SideVolts, eval, fit};
+use clap::Subcommand;
 
-/// A command failure: exit code and message.
-pub struct Failure {
-    /// Process exit code.
-    pub code: u8,
-    /// Message for the operator.
-    pub message: String,
+use super::{Failure, bad as bad_input, other};
+use crate::positioner::files::{self, SweepRow};
+use crate::positioner::{PositionerModel, SideVolts, eval, fit};
+
+/// The `positioner` subcommands.
+#[derive(Subcommand)]
+pub enum PosCmd {
+    /// Fit a model to sweeps (in time order, starting from the wiped state).
+    Fit {
+        /// Sweep files (`t_s,daq_v,left_um,right_um` or with `left_v,right_v`).
+        #[arg(required = true)]
+        sweeps: Vec<PathBuf>,
+        /// Model file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Plan DAQ voltages for target heights, continuing from the model's state.
+    Plan {
+        /// Model file.
+        #[arg(long)]
+        model: PathBuf,
+        /// Targets (`target_um`, or `left_um,right_um`).
+        #[arg(long)]
+        targets: PathBuf,
+        /// Plan file to write (`target_index,left_v,right_v`).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write an identification sweep of the simulated blade.
+    Simulate {
+        /// Sweep file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the random reversals and the sensor noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Plot a measured sweep (left side) with the model over it, as SVG.
+    Plot {
+        /// Model file.
+        #[arg(long)]
+        model: PathBuf,
+        /// Sweep file.
+        #[arg(long)]
+        sweep: PathBuf,
+        /// SVG file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
-fn bad_input(message: impl ToString) -> Failure {
-    Failure {
-        code: 2,
-        message: message.to_string(),
-    }
-}
-
-fn other(message: impl ToString) -> Failure {
-    Failure {
-        code: 1,
-        message: message.to_string(),
-    }
-}
-
-/// Reads a model file.
+/// Runs `recoater positioner …`.
 ///
 /// # Errors
-/// Exit code 2 if it cannot be read or parsed.
-pub fn load_model(path: &Path) -> Result<PositionerModel, Failure> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| bad_input(format!("{}: cannot read: {e}", path.display())))?;
-    let m: PositionerModel = serde_json::from_str(&text).map_err(|e| {
-        bad_input(format!(
-            "{}:{}: column {}: not a positioner model: {e}",
-            path.display(),
-            e.line(),
-            e.column()
-        ))
-    })?;
-    for side in [&m.left, &m.right] {
-        let n = super::model::hysterons(side.k);
-        if side.k == 0 || side.weights_um.len() != n || side.state.len() != n {
-            return Err(bad_input(format!(
-                "{}: inconsistent model grid",
-                path.display()
-            )));
-        }
+/// A [`Failure`]: 2 for bad input files or targets, 1 for anything else.
+pub fn run(cmd: &PosCmd) -> Result<String, Failure> {
+    match cmd {
+        PosCmd::Fit { sweeps, out } => fit_cmd(sweeps, out),
+        PosCmd::Plan {
+            model,
+            targets,
+            out,
+        } => plan_cmd(model, targets, out),
+        PosCmd::Simulate { out, seed } => simulate_cmd(out, *seed),
+        PosCmd::Plot { model, sweep, out } => plot_cmd(model, sweep, out),
     }
-    Ok(m)
+}
+
+/// Reads a model file; exit code 2 when it cannot be used.
+fn load_model(path: &Path) -> Result<PositionerModel, Failure> {
+    files::read_model(path).map_err(bad_input)
 }
 
 /// `fit SWEEP… --out MODEL.json`.
 ///
 /// # Errors
 /// Exit code 2 for malformed sweeps.
-pub fn fit_cmd(sweeps: &[PathBuf], out: &Path) -> Result<String, Failure> {
+fn fit_cmd(sweeps: &[PathBuf], out: &Path) -> Result<String, Failure> {
     let mut rows: Vec<SweepRow> = Vec::new();
     for s in sweeps {
         rows.extend(files::read_sweep(s).map_err(bad_input)?);
@@ -84,7 +107,7 @@ pub fn fit_cmd(sweeps: &[PathBuf], out: &Path) -> Result<String, Failure> {
 /// # Errors
 /// Exit code 2 for malformed files and unreachable targets; no plan is
 /// written then.
-pub fn plan_cmd(model: &Path, targets: &Path, out: &Path) -> Result<String, Failure> {
+fn plan_cmd(model: &Path, targets: &Path, out: &Path) -> Result<String, Failure> {
     let mut m = load_model(model)?;
     let ts = files::read_targets(targets).map_err(bad_input)?;
     let mut rows: Vec<(usize, SideVolts)> = Vec::with_capacity(ts.len());
@@ -107,7 +130,7 @@ pub fn plan_cmd(model: &Path, targets: &Path, out: &Path) -> Result<String, Fail
 ///
 /// # Errors
 /// I/O errors.
-pub fn simulate_cmd(out: &Path, seed: u64) -> Result<String, Failure> {
+fn simulate_cmd(out: &Path, seed: u64) -> Result<String, Failure> {
     let mut bench = eval::SimBench::new(seed);
     let rows = bench.sweep(&eval::identification_sequence(seed));
     files::write_sweep(out, &rows).map_err(|e| other(format!("{}: {e}", out.display())))?;
@@ -120,7 +143,7 @@ pub fn simulate_cmd(out: &Path, seed: u64) -> Result<String, Failure> {
 ///
 /// # Errors
 /// Exit code 2 for bad files; 1 when no font is found.
-pub fn plot_cmd(model: &Path, sweep: &Path, out: &Path) -> Result<String, Failure> {
+fn plot_cmd(model: &Path, sweep: &Path, out: &Path) -> Result<String, Failure> {
     use plotters::prelude::*;
     let m = load_model(model)?;
     let rows = files::read_sweep(sweep).map_err(bad_input)?;

@@ -1,0 +1,375 @@
+//! `recoater dem`: runs the DEM spreading and angle-of-repose scenarios of
+//! `dem` from the command line and writes their results.
+//!
+//! Every flag defaults to the calibrated medium powder (15–45 µm, γ = γ0,
+//! μ = 0.5, μ_r = 0.1) at CI scale. Errors carry the exit code: 2 for a bad
+//! parameter (nothing is written), 1 when the output cannot be written.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use dem::{
+    PowderSettings, Progress, RecoatReport, RecoatResult, RecoatSettings, ReposeReport,
+    ReposeResult, ReposeSettings, run_recoat, run_repose,
+};
+
+use super::study::{SweepArgs, TaskArgs};
+use super::{Failure, bad, other};
+
+/// The DEM subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum DemCmd {
+    /// Spread one layer and measure it: writes `metrics.json` and
+    /// `forces.csv` in `--out`.
+    Recoat(RecoatArgs),
+    /// Angle of repose of a lifted column: writes `metrics.json` and the
+    /// heap silhouette `profile.csv` in `--out`.
+    Repose(ReposeArgs),
+    /// A parameter study: every point of a study file (docs/studies.md),
+    /// on this machine or on a Slurm cluster, into `--out`.
+    Sweep(SweepArgs),
+    /// One task of a study (what the executors run; not for people).
+    #[command(hide = true)]
+    SweepTask(TaskArgs),
+}
+
+/// Powder and contact flags shared by both scenarios.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PowderArgs {
+    /// Sieve range `MIN-MAX` in µm: the thesis's `0-25` (fine, mean
+    /// 14 µm), `15-45` (medium, mean 34 µm), `45-106` (coarse, mean 72 µm),
+    /// or any other (mean: the middle of the range).
+    #[arg(long, default_value = PowderSettings::DEFAULT_POWDER)]
+    pub powder: String,
+    /// Particle–particle and particle–wall surface energy over γ0 = 0.1 mJ/m².
+    #[arg(long, default_value_t = PowderSettings::DEFAULT.surface_energy, allow_negative_numbers = true)]
+    pub surface_energy: f64,
+    /// Rolling resistance coefficient μ_r (particles and walls).
+    #[arg(long, default_value_t = PowderSettings::DEFAULT.rolling, allow_negative_numbers = true)]
+    pub rolling: f64,
+    /// Coulomb friction coefficient μ (particles and walls).
+    #[arg(long, default_value_t = PowderSettings::DEFAULT.friction, allow_negative_numbers = true)]
+    pub friction: f64,
+    /// Periodic width across the blade, µm (at least 3 d_max; default 4
+    /// d_max for recoat, 3 d_max for repose). Sets the particle count.
+    #[arg(long, allow_negative_numbers = true)]
+    pub width_um: Option<f64>,
+    /// Seed of sizes and positions.
+    #[arg(long, default_value_t = PowderSettings::DEFAULT.seed)]
+    pub seed: u64,
+    /// Worker threads (0: one per core); results do not depend on it.
+    #[arg(long, default_value_t = PowderSettings::DEFAULT.threads)]
+    pub threads: usize,
+    /// Output directory (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Flags of `recoater dem recoat`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RecoatArgs {
+    /// Layer thickness: build plate below the supply floor, µm.
+    #[arg(long, default_value_t = RecoatSettings::DEFAULT.layer_um, allow_negative_numbers = true)]
+    pub layer_um: f64,
+    /// Blade tip above the build plate, µm (default: the layer thickness).
+    #[arg(long, allow_negative_numbers = true)]
+    pub gap_um: Option<f64>,
+    /// Blade velocity, mm/s.
+    #[arg(long, default_value_t = RecoatSettings::DEFAULT.velocity_mm_s, allow_negative_numbers = true)]
+    pub velocity_mm_s: f64,
+    /// Length of the build plate measured, mm. Sets the particle count
+    /// with `--width-um` (defaults: about 1,500 particles, 20 s).
+    #[arg(long, default_value_t = RecoatSettings::DEFAULT.length_mm, allow_negative_numbers = true)]
+    pub length_mm: f64,
+    /// Friction coefficient of the build plate and supply floor, which
+    /// stand for a rough plate or the previous layer (docs/dem.md).
+    #[arg(long, default_value_t = RecoatSettings::DEFAULT.plate_friction, allow_negative_numbers = true)]
+    pub plate_friction: f64,
+    /// Rolling resistance coefficient of the build plate and supply floor.
+    #[arg(long, default_value_t = RecoatSettings::DEFAULT.plate_rolling, allow_negative_numbers = true)]
+    pub plate_rolling: f64,
+    /// Powder, contact and output flags.
+    #[command(flatten)]
+    pub common: PowderArgs,
+}
+
+/// Flags of `recoater dem repose`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReposeArgs {
+    /// Platform length along x, µm (default 600 µm for the medium powder,
+    /// scaled with d_max for the others).
+    #[arg(long, allow_negative_numbers = true)]
+    pub platform_um: Option<f64>,
+    /// Column height, µm: with the widths it sets the particle count
+    /// (default 1100 µm for the medium powder, scaled with d_max).
+    #[arg(long, allow_negative_numbers = true)]
+    pub column_height_um: Option<f64>,
+    /// Longest settling time after the column has cleared the powder, ms
+    /// (settling ends earlier once the heap is at rest).
+    #[arg(long, default_value_t = ReposeSettings::DEFAULT.relax_ms, allow_negative_numbers = true)]
+    pub relax_ms: f64,
+    /// Powder, contact and output flags.
+    #[command(flatten)]
+    pub common: PowderArgs,
+}
+
+impl PowderArgs {
+    fn settings(&self) -> PowderSettings {
+        PowderSettings {
+            powder: self.powder.clone(),
+            surface_energy: self.surface_energy,
+            rolling: self.rolling,
+            friction: self.friction,
+            width_um: self.width_um,
+            seed: self.seed,
+            threads: self.threads,
+        }
+    }
+}
+
+impl RecoatArgs {
+    /// The scenario's settings, as given.
+    pub fn settings(&self) -> RecoatSettings {
+        RecoatSettings {
+            layer_um: self.layer_um,
+            gap_um: self.gap_um,
+            velocity_mm_s: self.velocity_mm_s,
+            length_mm: self.length_mm,
+            plate_friction: self.plate_friction,
+            plate_rolling: self.plate_rolling,
+            common: self.common.settings(),
+        }
+    }
+}
+
+impl ReposeArgs {
+    /// The scenario's settings, as given.
+    pub fn settings(&self) -> ReposeSettings {
+        ReposeSettings {
+            platform_um: self.platform_um,
+            column_height_um: self.column_height_um,
+            relax_ms: self.relax_ms,
+            common: self.common.settings(),
+        }
+    }
+}
+
+/// Writes `bytes` to `path` atomically; exit code 1 when it cannot.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Failure> {
+    crate::fsutil::write_atomic(path, bytes).map_err(other)
+}
+
+fn create_dir(dir: &Path) -> Result<(), Failure> {
+    std::fs::create_dir_all(dir).map_err(|e| other(format!("{}: {e}", dir.display())))
+}
+
+/// The blade force series as `t_s,x_mm,fx_n_per_m,fz_n_per_m`.
+pub fn forces_csv(r: &RecoatResult) -> Vec<u8> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["t_s", "x_mm", "fx_n_per_m", "fz_n_per_m"])
+        .expect("in memory");
+    for f in &r.series {
+        w.serialize((f.t_s, f.x_mm, f.fx_n_per_m, f.fz_n_per_m))
+            .expect("in memory");
+    }
+    w.into_inner().expect("in memory")
+}
+
+/// A progress line on stderr, only when it is a terminal, and only after
+/// the run has taken a couple of seconds.
+struct ProgressLine {
+    start: Instant,
+    last: Instant,
+    shown: bool,
+    tty: bool,
+}
+
+impl ProgressLine {
+    fn new() -> Self {
+        let now = Instant::now();
+        Self {
+            start: now,
+            last: now,
+            shown: false,
+            tty: std::io::stderr().is_terminal(),
+        }
+    }
+
+    fn update(&mut self, p: Progress) {
+        let elapsed = self.start.elapsed();
+        if !self.tty
+            || elapsed < Duration::from_secs(2)
+            || self.last.elapsed() < Duration::from_millis(200)
+        {
+            return;
+        }
+        self.last = Instant::now();
+        self.shown = true;
+        let eta = if p.fraction > 0.0 {
+            elapsed.as_secs_f64() * (1.0 - p.fraction) / p.fraction
+        } else {
+            0.0
+        };
+        eprint!(
+            "\r{:>5.1} % {:?}: {} steps, {} particles, {:.0} s left   ",
+            100.0 * p.fraction,
+            p.phase,
+            p.steps,
+            p.particles,
+            eta
+        );
+    }
+
+    fn finish(self) {
+        if self.shown {
+            eprintln!();
+        }
+    }
+}
+
+/// Runs `recoater dem …`; returns the summary line to print.
+///
+/// # Errors
+/// [`Failure`]: 2 for bad parameters (before anything is written), 1 for
+/// output errors.
+pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
+    match cmd {
+        DemCmd::Sweep(a) => super::study::sweep(a),
+        DemCmd::SweepTask(a) => super::study::task(a),
+        DemCmd::Recoat(a) => {
+            let p = a.settings().params().map_err(bad)?;
+            let mut line = ProgressLine::new();
+            let r = run_recoat(&p, |pr| line.update(pr)).map_err(|e| bad(e.0))?;
+            line.finish();
+            let m = &r.metrics;
+            let report = RecoatReport::from(&r);
+            let out = &a.common.out;
+            create_dir(out)?;
+            write_atomic(&out.join("forces.csv"), &forces_csv(&r))?;
+            let json = serde_json::to_vec_pretty(&report).expect("reports serialize");
+            write_atomic(&out.join("metrics.json"), &json)?;
+            Ok(format!(
+                "packing fraction {:.3} ± {:.3}, roughness {:.1} µm, Fx {:.3} N/m (RMS {:.3}), Fz {:.3} N/m; {} particles, {} steps, {:.1} s",
+                m.packing_fraction_mean,
+                m.packing_fraction_std,
+                m.roughness_um,
+                m.fx_mean_n_per_m,
+                m.fx_rms_n_per_m,
+                m.fz_mean_n_per_m,
+                m.particles,
+                m.steps,
+                m.wall_time_s
+            ))
+        }
+        DemCmd::Repose(a) => {
+            let p = a.settings().params().map_err(bad)?;
+            let mut line = ProgressLine::new();
+            let r = run_repose(&p, |pr| line.update(pr)).map_err(|e| bad(e.0))?;
+            line.finish();
+            let report = ReposeReport::from(&r);
+            let out = &a.common.out;
+            create_dir(out)?;
+            let json = serde_json::to_vec_pretty(&report).expect("reports serialize");
+            write_atomic(&out.join("metrics.json"), &json)?;
+            write_atomic(&out.join("profile.csv"), &profile_csv(&r))?;
+            Ok(format!(
+                "angle of repose {:.1}° ({:.1}°, {:.1}°), fixed-base {:.1}°, {} of {} particles on the platform, {:.1} s",
+                r.angle_deg,
+                r.left_deg,
+                r.right_deg,
+                r.base_angle_deg,
+                r.particles_on_platform,
+                r.particles,
+                r.wall_time_s
+            ))
+        }
+    }
+}
+
+/// The heap's silhouette, `x_um,height_um`, one row per column of the
+/// height map across the platform.
+fn profile_csv(r: &ReposeResult) -> Vec<u8> {
+    let mut out = String::from("x_um,height_um\n");
+    for (x, h) in &r.profile {
+        out.push_str(&format!("{x:.2},{h:.2}\n"));
+    }
+    out.into_bytes()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::{CommandFactory, Parser};
+    use dem::{ScenarioKind, Settings, SizeSpec};
+
+    #[derive(Parser)]
+    #[command(no_binary_name = true)]
+    struct Cli {
+        #[command(subcommand)]
+        cmd: DemCmd,
+    }
+
+    fn recoat(args: &[&str]) -> RecoatArgs {
+        let mut argv = vec!["recoat", "--out", "-"];
+        argv.extend_from_slice(args);
+        match Cli::try_parse_from(argv).unwrap().cmd {
+            DemCmd::Recoat(a) => a,
+            _ => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn sieve_ranges_parse_and_nonsense_is_refused() {
+        let powder = |p: &str| {
+            recoat(&["--powder", p])
+                .settings()
+                .params()
+                .map(|p| p.powder)
+        };
+        assert_eq!(powder("15-45").unwrap(), SizeSpec::MEDIUM);
+        assert_eq!(powder("0-25").unwrap(), SizeSpec::FINE);
+        assert_eq!(powder("coarse").unwrap(), SizeSpec::COARSE);
+        // Any other range: its midpoint as the mean.
+        assert_eq!(
+            powder("10-20").unwrap(),
+            SizeSpec::Sieve {
+                min_um: 10.0,
+                max_um: 20.0,
+                mean_um: 15.0
+            }
+        );
+        for bad in ["20-10", "fine-ish"] {
+            let e = powder(bad).unwrap_err().to_string();
+            assert!(e.contains("--powder") && e.contains(bad), "{e}");
+        }
+    }
+
+    #[test]
+    fn the_flag_defaults_are_the_settings_defaults() {
+        assert_eq!(recoat(&[]).settings(), RecoatSettings::default());
+        let DemCmd::Repose(r) = Cli::try_parse_from(["repose", "--out", "-"]).unwrap().cmd else {
+            unreachable!()
+        };
+        assert_eq!(r.settings(), ReposeSettings::default());
+    }
+
+    /// A study sets the scenario's flags by name: both must know the same
+    /// names.
+    #[test]
+    fn a_study_names_the_same_settings_as_the_flags() {
+        let cmd = Cli::command();
+        for kind in [ScenarioKind::Recoat, ScenarioKind::Repose] {
+            let sub = cmd.find_subcommand(kind.name()).unwrap();
+            let mut flags: Vec<&str> = sub
+                .get_arguments()
+                .filter_map(|a| a.get_long())
+                .filter(|l| *l != "out" && *l != "help")
+                .collect();
+            flags.sort_unstable();
+            let mut names = Settings::names(kind).to_vec();
+            names.sort_unstable();
+            assert_eq!(flags, names, "{}", kind.name());
+        }
+    }
+}
