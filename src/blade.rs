@@ -86,7 +86,7 @@ impl Blade {
     /// A message naming the model file if it cannot be used.
     pub fn load(config: &Config, data_dir: &Path) -> Result<Self, String> {
         let model = match &config.positioner.model_file {
-            Some(f) => crate::positioner::cli::load_model(f).map_err(|e| e.message)?,
+            Some(f) => crate::positioner::files::read_model(f).map_err(|e| e.to_string())?,
             None => linear_model(config),
         };
         let state_file = data_dir.join("positioner-state.json");
@@ -178,14 +178,12 @@ impl Blade {
             commanded_height_um: self.commanded.map(|c| c.0),
             commanded_tilt_um: self.commanded.map_or(0.0, |c| c.1),
         };
-        let tmp = self.state_file.with_extension("json.tmp");
         let text = serde_json::to_string(&p).expect("state serializes");
-        if let Err(e) =
-            std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, &self.state_file))
-        {
+        if let Err(e) = crate::fsutil::write_atomic(&self.state_file, text.as_bytes()) {
             tracing::error!(
-                "cannot save the positioner state to {}: {e}",
-                self.state_file.display()
+                "cannot save the positioner state to {}: {}",
+                self.state_file.display(),
+                e.source
             );
         }
     }

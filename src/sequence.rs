@@ -762,11 +762,9 @@ impl Runner<'_> {
                     .map_err(|e| show(&e))?;
                 let run = rec.id;
                 if let Err(e) = self.device.run_queued(run, *params).await {
-                    let _ = self.runs.not_started(
-                        run,
-                        RunState::Fault,
-                        format!("not started: {e}"),
-                    );
+                    let _ =
+                        self.runs
+                            .not_started(run, RunState::Fault, format!("not started: {e}"));
                     return Err(format!("run {run} not started: {e}"));
                 }
                 let r = crate::jobs::wait_final(self.runs, run).await;

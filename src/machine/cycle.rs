@@ -173,7 +173,11 @@ where
 
     /// The thesis sequence: home if needed, set the pistons and the blade,
     /// tare, record the pass, return home with the blade up.
-    pub(super) async fn cycle(&mut self, ctx: &mut RunCtx, params: RecoatParams) -> Result<(), Abort> {
+    pub(super) async fn cycle(
+        &mut self,
+        ctx: &mut RunCtx,
+        params: RecoatParams,
+    ) -> Result<(), Abort> {
         let id = ctx.id;
         let clock = self.dev.clock;
         let config = Arc::clone(&self.config);

@@ -78,7 +78,11 @@ where
     /// Moves the blade through the positioner: plans first (nothing moves
     /// for an unreachable target), wipes out an unknown state if the axis
     /// is parked at home, then ramps within the slew limit.
-    pub(super) async fn move_blade(&mut self, height_um: f64, tilt_um: f64) -> Result<(), BladeError> {
+    pub(super) async fn move_blade(
+        &mut self,
+        height_um: f64,
+        tilt_um: f64,
+    ) -> Result<(), BladeError> {
         self.blade.plan(height_um, tilt_um)?;
         if !self.blade.state_known() {
             self.require_parked("the hysteretic state is unknown")

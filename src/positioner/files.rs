@@ -30,6 +30,57 @@ pub(crate) fn err(file: &Path, line: u64, column: &str, message: impl Into<Strin
     }
 }
 
+/// A model file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelFileError {
+    /// It cannot be read.
+    #[error("{}: cannot read: {source}", path.display())]
+    Read {
+        /// The model file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// It is not the JSON of a model.
+    #[error("{}:{}: column {}: not a positioner model: {source}", path.display(), source.line(), source.column())]
+    Parse {
+        /// The model file.
+        path: PathBuf,
+        /// Where and why.
+        source: serde_json::Error,
+    },
+    /// Its grids do not match their sizes.
+    #[error("{}: inconsistent model grid", path.display())]
+    Grid {
+        /// The model file.
+        path: PathBuf,
+    },
+}
+
+/// Reads a model file (as `positioner fit` writes it) and checks that its
+/// grids are whole.
+///
+/// # Errors
+/// A [`ModelFileError`] naming the file.
+pub fn read_model(path: &Path) -> Result<super::PositionerModel, ModelFileError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ModelFileError::Read {
+        path: path.into(),
+        source,
+    })?;
+    let m: super::PositionerModel =
+        serde_json::from_str(&text).map_err(|source| ModelFileError::Parse {
+            path: path.into(),
+            source,
+        })?;
+    for side in [&m.left, &m.right] {
+        let n = super::model::hysterons(side.k);
+        if side.k == 0 || side.weights_um.len() != n || side.state.len() != n {
+            return Err(ModelFileError::Grid { path: path.into() });
+        }
+    }
+    Ok(m)
+}
+
 /// One sweep sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SweepRow {
@@ -234,26 +285,22 @@ pub fn read_targets(file: &Path) -> Result<Vec<(u64, f64, f64)>, FileError> {
     Ok(out)
 }
 
-/// Writes `PLAN.csv` through a temporary file, so a failed run leaves no
-/// partial plan.
+/// Writes `PLAN.csv` atomically, so a failed run leaves no partial plan.
 ///
 /// # Errors
 /// I/O errors.
 pub fn write_plan(file: &Path, rows: &[(usize, SideVolts)]) -> std::io::Result<()> {
-    let tmp = file.with_extension("csv.tmp");
-    {
-        let mut w = csv::Writer::from_path(&tmp)?;
-        w.write_record(["target_index", "left_v", "right_v"])?;
-        for (i, v) in rows {
-            w.write_record([
-                i.to_string(),
-                format!("{:.6}", v.left_v),
-                format!("{:.6}", v.right_v),
-            ])?;
-        }
-        w.flush()?;
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["target_index", "left_v", "right_v"])?;
+    for (i, v) in rows {
+        w.write_record([
+            i.to_string(),
+            format!("{:.6}", v.left_v),
+            format!("{:.6}", v.right_v),
+        ])?;
     }
-    std::fs::rename(&tmp, file)
+    let bytes = w.into_inner().map_err(|e| e.into_error())?;
+    crate::fsutil::write_atomic(file, &bytes).map_err(|e| e.source)
 }
 
 /// Writes a sweep file (used to record simulated sweeps).
@@ -261,22 +308,19 @@ pub fn write_plan(file: &Path, rows: &[(usize, SideVolts)]) -> std::io::Result<(
 /// # Errors
 /// I/O errors.
 pub fn write_sweep(file: &Path, rows: &[SweepRow]) -> std::io::Result<()> {
-    let tmp = file.with_extension("csv.tmp");
-    {
-        let mut w = csv::Writer::from_path(&tmp)?;
-        w.write_record(["t_s", "left_v", "right_v", "left_um", "right_um"])?;
-        for r in rows {
-            w.write_record([
-                format!("{:.4}", r.t_s),
-                format!("{:.5}", r.left_v),
-                format!("{:.5}", r.right_v),
-                format!("{:.4}", r.left_um),
-                format!("{:.4}", r.right_um),
-            ])?;
-        }
-        w.flush()?;
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["t_s", "left_v", "right_v", "left_um", "right_um"])?;
+    for r in rows {
+        w.write_record([
+            format!("{:.4}", r.t_s),
+            format!("{:.5}", r.left_v),
+            format!("{:.5}", r.right_v),
+            format!("{:.4}", r.left_um),
+            format!("{:.4}", r.right_um),
+        ])?;
     }
-    std::fs::rename(&tmp, file)
+    let bytes = w.into_inner().map_err(|e| e.into_error())?;
+    crate::fsutil::write_atomic(file, &bytes).map_err(|e| e.source)
 }
 
 #[cfg(test)]

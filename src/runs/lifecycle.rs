@@ -176,7 +176,10 @@ impl RunStore {
         self.change(id, |r| {
             let kept = (r.state, r.started_at.clone(), r.finished_at.clone());
             f(r);
-            debug_assert_eq!(r.state, kept.0, "run {id}: a state change outside the lifecycle");
+            debug_assert_eq!(
+                r.state, kept.0,
+                "run {id}: a state change outside the lifecycle"
+            );
             (r.state, r.started_at, r.finished_at) = kept;
         })
     }

@@ -150,7 +150,12 @@ impl RunStore {
         self.run_dir(id).join("trace.csv")
     }
 
-    pub(super) fn write(&self, db: &Connection, rec: &RunRecord, insert: bool) -> Result<(), StoreError> {
+    pub(super) fn write(
+        &self,
+        db: &Connection,
+        rec: &RunRecord,
+        insert: bool,
+    ) -> Result<(), StoreError> {
         let json = serde_json::to_string(rec).expect("records serialise");
         let sql = if insert {
             "INSERT INTO runs (id, kind, state, created_at, finished_at, print_id, layer,
