@@ -21,8 +21,8 @@ use crate::runs::{RunRecord, RunStore};
 pub struct AppState {
     /// The job queue (queued recoats, prints).
     pub jobs: crate::jobs::Jobs,
-    /// The calibration session, if one was started since the daemon began.
-    pub calibration: Arc<tokio::sync::Mutex<Option<crate::calseq::Session>>>,
+    /// The guided weight calibration.
+    pub calibration: Arc<crate::jobs::calibration::CalibrationDesk>,
     /// The simulated machine, when the daemon runs on it.
     pub sim: Option<sim_hal::SimMachine>,
     /// The device task.
@@ -696,24 +696,11 @@ async fn identify(
     Ok(Json(out?))
 }
 
-/// At shutdown: cancels a calibration session left open and closes its run
-/// (`aborted`); its readings stay on disk.
-pub async fn close_calibration(
-    slot: &tokio::sync::Mutex<Option<crate::calseq::Session>>,
-    runs: &RunStore,
-) {
-    let mut slot = slot.lock().await;
-    if let Some(session) = slot.as_mut().filter(|x| x.is_open()) {
-        session.cancel();
-        session.error = Some("the daemon shut down".into());
-        calibration::sync_run(runs, session);
-    }
-}
-
 /// The scripted weight calibration and the simulated machine's weights.
 mod calibration {
     use super::*;
-    use crate::calseq::{Axis, Sequence, Session, SessionState};
+    use crate::calseq::Axis;
+    use crate::jobs::calibration::{CalibrationError, SequenceSource};
 
     /// Body of `POST /api/v1/calibration/sequence` (all optional).
     #[derive(Debug, Default, serde::Deserialize, utoipa::ToSchema)]
@@ -726,44 +713,16 @@ mod calibration {
         sequence: Option<String>,
     }
 
-    /// Mirrors a session into its run of the history (kind
-    /// `calibration`): state, and what it produced.
-    pub(super) fn sync_run(runs: &RunStore, session: &Session) {
-        use crate::runs::RunState;
-        let Some(id) = session.run_id else { return };
-        let state = match session.state {
-            SessionState::WaitingForOperator | SessionState::Measuring => RunState::Running,
-            SessionState::Completed => RunState::Completed,
-            SessionState::Failed => RunState::Fault,
-            SessionState::Cancelled => RunState::Aborted,
-        };
-        let calibration_id = session.result.as_ref().map(|c| c.calibration_id.clone());
-        let result = json!({
-            "session": session.id,
-            "step": session.step,
-            "steps": session.steps,
-            "readings_file": session.readings_file,
-            "calibration_file": session.result.as_ref().map(|c| c.calibration_file.clone()),
-        });
-        let record = |r: &mut RunRecord| {
-            r.calibration_id = calibration_id;
-            r.message.clone_from(&session.error);
-            r.result = Some(result);
-        };
-        let stored = if state.is_final() {
-            runs.finish(id, state, session.error.clone(), record)
-        } else {
-            runs.advance(id, state, record)
-        };
-        if let Err(e) = stored {
-            tracing::error!(run = id, "cannot store the calibration run: {e}");
+    impl From<CalibrationError> for ApiError {
+        fn from(e: CalibrationError) -> Self {
+            let status = match &e {
+                CalibrationError::Unprocessable(_) => StatusCode::UNPROCESSABLE_ENTITY,
+                CalibrationError::Conflict(_) => StatusCode::CONFLICT,
+                CalibrationError::NoSession => return ApiError::not_found(e),
+                CalibrationError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            };
+            ApiError::new(status, e.to_string())
         }
-    }
-
-    fn no_session() -> ApiError {
-        ApiError::not_found(
-            "calibration session (start one with POST /api/v1/calibration/sequence)",
-        )
     }
 
     #[utoipa::path(post, path = "/api/v1/calibration/sequence", tag = "calibration", summary = "Start a guided weight calibration",
@@ -783,49 +742,18 @@ mod calibration {
                 )
             })?
         };
-        let unprocessable = |m: String| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, m);
-        let sequence = match (req.file, req.sequence) {
+        let source = match (req.file, req.sequence) {
             (Some(_), Some(_)) => {
-                return Err(unprocessable(
-                    "give either `file` or `sequence`, not both".into(),
+                return Err(ApiError::new(
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    "give either `file` or `sequence`, not both",
                 ));
             }
-            (None, Some(text)) => {
-                Sequence::parse(&text).map_err(|e| unprocessable(format!("sequence: {e}")))?
-            }
-            (Some(f), None) => Sequence::load(&f).map_err(unprocessable)?,
-            (None, None) => {
-                Sequence::load(&s.config.calibration.sequence_file).map_err(unprocessable)?
-            }
+            (None, Some(text)) => SequenceSource::Text(text),
+            (Some(f), None) => SequenceSource::File(f),
+            (None, None) => SequenceSource::Configured,
         };
-        let mut slot = s.calibration.lock().await;
-        if let Some(open) = slot.as_ref().filter(|x| x.is_open()) {
-            return Err(ApiError::new(
-                StatusCode::CONFLICT,
-                format!(
-                    "calibration session {} is open (step {} of {}); finish or cancel it first",
-                    open.id,
-                    open.step + 1,
-                    open.steps
-                ),
-            ));
-        }
-        let session = Session::start(s.runs.data_dir(), sequence).map_err(|e| {
-            ApiError::new(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                format!("cannot create the calibration session: {e}"),
-            )
-        })?;
-        let mut session = session;
-        let run = s
-            .runs
-            .begin("calibration", |_| {})
-            .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
-        session.run_id = Some(run.id);
-        sync_run(&s.runs, &session);
-        tracing::info!(session = %session.id, run = run.id, steps = session.steps, "calibration session started");
-        let body = Json(serde_json::to_value(&session).expect("serialisable"));
-        *slot = Some(session);
+        let body = Json(s.calibration.start(source).await?);
         Ok((StatusCode::CREATED, body).into_response())
     }
 
@@ -834,9 +762,7 @@ mod calibration {
     pub(super) async fn get_session(
         State(s): State<AppState>,
     ) -> Result<Json<serde_json::Value>, ApiError> {
-        let slot = s.calibration.lock().await;
-        let session = slot.as_ref().ok_or_else(no_session)?;
-        Ok(Json(serde_json::to_value(session).expect("serialisable")))
+        Ok(Json(s.calibration.session().await?))
     }
 
     #[utoipa::path(post, path = "/api/v1/calibration/sequence/confirm", tag = "calibration", summary = "Confirm the prompt and take the reading",
@@ -844,51 +770,7 @@ mod calibration {
     pub(super) async fn confirm(
         State(s): State<AppState>,
     ) -> Result<Json<serde_json::Value>, ApiError> {
-        let (samples, settle_s) = {
-            let mut slot = s.calibration.lock().await;
-            let session = slot.as_mut().ok_or_else(no_session)?;
-            if session.state != SessionState::WaitingForOperator {
-                return Err(ApiError::new(
-                    StatusCode::CONFLICT,
-                    format!(
-                        "calibration session {} is {:?}, not waiting for a confirmation",
-                        session.id, session.state
-                    ),
-                ));
-            }
-            session.state = SessionState::Measuring;
-            (session.sequence.samples, session.sequence.settle_s)
-        };
-        // The lock is not held while the bridges are read, so the session
-        // can be watched meanwhile.
-        let reading = s.device.measure_bridges(samples, settle_s).await;
-        let mut slot = s.calibration.lock().await;
-        let session = slot.as_mut().ok_or_else(no_session)?;
-        if session.state != SessionState::Measuring {
-            // Cancelled while measuring: the reading is not used.
-            return Ok(Json(serde_json::to_value(&*session).expect("serialisable")));
-        }
-        match reading {
-            Ok(r) => {
-                let recorded = session.record(r);
-                sync_run(&s.runs, session);
-                if let Err(e) = recorded {
-                    return Err(ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e));
-                }
-                if session.state == SessionState::Completed {
-                    tracing::info!(session = %session.id, "calibration fitted and stored");
-                }
-            }
-            Err(e) => {
-                // The step can be repeated: the session waits again.
-                session.state = SessionState::WaitingForOperator;
-                return Err(ApiError::new(
-                    StatusCode::CONFLICT,
-                    format!("the reading was not taken: {e}"),
-                ));
-            }
-        }
-        Ok(Json(serde_json::to_value(&*session).expect("serialisable")))
+        Ok(Json(s.calibration.confirm().await?))
     }
 
     #[utoipa::path(delete, path = "/api/v1/calibration/sequence", tag = "calibration", summary = "Cancel the session (its readings stay)",
@@ -896,20 +778,7 @@ mod calibration {
     pub(super) async fn cancel(
         State(s): State<AppState>,
     ) -> Result<Json<serde_json::Value>, ApiError> {
-        let mut slot = s.calibration.lock().await;
-        let session = slot.as_mut().ok_or_else(no_session)?;
-        if !session.is_open() {
-            return Err(ApiError::new(
-                StatusCode::CONFLICT,
-                format!(
-                    "calibration session {} has already ended ({:?})",
-                    session.id, session.state
-                ),
-            ));
-        }
-        session.cancel();
-        sync_run(&s.runs, session);
-        Ok(Json(serde_json::to_value(&*session).expect("serialisable")))
+        Ok(Json(s.calibration.cancel().await?))
     }
 
     /// A weight on the simulated blade.

@@ -209,8 +209,11 @@ pub async fn serve(
     };
     let jobs = jobs::Jobs::start(Arc::clone(&runs), device.clone(), time_scale)
         .map_err(|e| ServeError::Backend(format!("job queue: {e}")))?;
-    let calibration: Arc<tokio::sync::Mutex<Option<calseq::Session>>> = Arc::default();
-    let runs_at_exit = Arc::clone(&runs);
+    let calibration = Arc::new(jobs::calibration::CalibrationDesk::new(
+        Arc::clone(&runs),
+        device.clone(),
+        config.calibration.sequence_file.clone(),
+    ));
     let state = api::AppState {
         jobs: jobs.clone(),
         calibration: Arc::clone(&calibration),
@@ -233,7 +236,7 @@ pub async fn serve(
         _ = shutdown => {
             tracing::info!("shutting down: outputs to the safe state");
             jobs.shutdown();
-            api::close_calibration(&calibration, &runs_at_exit).await;
+            calibration.close_at_shutdown().await;
             device.shutdown().await;
             let ended = tokio::time::timeout(SHUTDOWN_GRACE, &mut device_task).await;
             jobs.finish_shutdown().await;

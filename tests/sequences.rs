@@ -346,10 +346,19 @@ fn an_identify_step_records_the_same_run_as_the_http_request() {
     );
     assert_eq!(r.status(), 202, "{}", r.text().unwrap());
     let id = r.json::<Value>().unwrap()["id"].as_u64().unwrap();
-    let p = follow(&d, id, Duration::from_secs(120));
+    let p = follow(&d, id, Duration::from_secs(180));
     assert_eq!(p["state"], "completed", "{p}");
 
-    let r = d.post_json("/api/v1/blade/identify", &json!({}));
+    // The sweep's model fit takes seconds of CPU: longer than the harness
+    // client's timeout on a busy machine.
+    let r = reqwest::blocking::Client::builder()
+        .timeout(Duration::from_secs(180))
+        .build()
+        .unwrap()
+        .post(d.url("/api/v1/blade/identify"))
+        .json(&json!({}))
+        .send()
+        .unwrap();
     assert_eq!(r.status(), 200, "{}", r.text().unwrap());
 
     let runs = d.get_json("/api/v1/runs?kind=identification")["runs"].clone();

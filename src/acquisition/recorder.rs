@@ -279,7 +279,7 @@ impl Recorder {
     /// # Errors
     /// The writer's I/O error.
     ///
-    /// Call [`Fanout::flush`] first: rows still held there are not written.
+    /// Call [`Fanout::flush`](super::Fanout::flush) first: rows still held there are not written.
     pub async fn finish(mut self) -> std::io::Result<RecordingReport> {
         let lost_rows = self.outlet.lost;
         let lost_raw = self.lost_raw_blocks;

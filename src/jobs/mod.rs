@@ -10,6 +10,8 @@
 //! Prints are stored in the run database and survive restarts; one that a
 //! crash interrupted is marked `interrupted`, never resumed by itself.
 
+pub mod calibration;
+
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
