@@ -3,7 +3,6 @@
 #![warn(missing_docs)]
 
 pub mod acquisition;
-pub mod api;
 pub mod auth;
 pub mod blade;
 pub mod calseq;
@@ -14,6 +13,7 @@ pub mod dashboard;
 pub mod discrepancy;
 pub mod force;
 pub mod fsutil;
+pub mod http;
 pub mod jobs;
 pub mod machine;
 pub mod metrics;
@@ -214,7 +214,7 @@ pub async fn serve(
         device.clone(),
         config.calibration.sequence_file.clone(),
     ));
-    let state = api::AppState {
+    let state = http::AppState {
         jobs: jobs.clone(),
         calibration: Arc::clone(&calibration),
         sim,
@@ -226,7 +226,7 @@ pub async fn serve(
     };
     let (http_stop, http_stopped) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(
-        axum::serve(listener, api::app(state))
+        axum::serve(listener, http::app(state))
             .with_graceful_shutdown(async {
                 let _ = http_stopped.await;
             })

@@ -116,11 +116,21 @@ fn the_document_lists_every_route_and_the_docs_agree() {
     );
 
     // The route table is only built through the documented path.
-    let src = std::fs::read_to_string(common::root().join("src/api.rs")).unwrap();
-    assert!(
-        !src.contains(".route("),
-        "a route added outside `routes!` would miss the document"
-    );
+    let http = common::root().join("src/http");
+    let files: Vec<_> = std::fs::read_dir(&http)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "rs"))
+        .collect();
+    assert!(files.len() > 1, "the HTTP layer's files: {files:?}");
+    for f in files {
+        let src = std::fs::read_to_string(&f).unwrap();
+        assert!(
+            !src.contains(".route("),
+            "{}: a route added outside `routes!` would miss the document",
+            f.display()
+        );
+    }
 
     // Request bodies carry their schemas.
     let recoat = &doc["paths"]["/api/v1/recoats"]["post"]["requestBody"];

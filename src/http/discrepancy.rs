@@ -1,0 +1,123 @@
+//! `/api/v1/discrepancy`: the discrepancy workflow on a dataset or stored
+//! runs, and the files of its reports.
+
+use super::*;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+/// The routes of this resource, each with its OpenAPI description.
+pub(super) fn routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(discrepancy))
+        .routes(routes!(discrepancy_file))
+}
+
+/// Body of `POST /api/v1/discrepancy`: a dataset inline or stored runs,
+/// exactly one of the two.
+#[derive(serde::Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DiscrepancyRequest {
+    /// dataset.json's fields, every run with its file's text in `content`:
+    /// `{"kind": "positioner", "runs": [{"file": "a.csv", "protocol": "…", "content": "t_s,…"}]}`.
+    #[schema(value_type = Option<Object>)]
+    #[serde(default)]
+    pub dataset: Option<serde_json::Value>,
+    /// Ids of stored runs, in time order: identification sweeps (a
+    /// positioner dataset), or calibration sessions and sequences with
+    /// labelled readings (a force dataset).
+    #[serde(default)]
+    pub runs: Option<Vec<u64>>,
+    /// Seed of the permutation test and the bootstrap (default 0).
+    #[serde(default)]
+    pub seed: u64,
+}
+
+#[utoipa::path(post, path = "/api/v1/discrepancy", tag = "runs", summary = "Run the discrepancy workflow on a dataset",
+    request_body(content = DiscrepancyRequest, description = "The dataset inline, or the ids of stored runs"),
+    responses((status = 200, description = "report.json, with `id` and `report_dir` (under DATA_DIR/discrepancy)", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why (a bad dataset: 422 with file, line and column; an unknown run: 404)", body = ErrorBody)))]
+async fn discrepancy(
+    State(s): State<AppState>,
+    body: axum::body::Bytes,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let req: DiscrepancyRequest = serde_json::from_slice(&body).map_err(|e| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!("invalid request body: {e}"),
+        )
+    })?;
+    let dataset = match (req.dataset, req.runs) {
+        (Some(d), None) => d,
+        (None, Some(ids)) => {
+            use crate::discrepancy::RunsError;
+            crate::discrepancy::dataset_from_runs(&s.runs, &ids).map_err(|e| {
+                let status = match e {
+                    RunsError::NotFound(_) => StatusCode::NOT_FOUND,
+                    RunsError::Unusable(_) => StatusCode::UNPROCESSABLE_ENTITY,
+                };
+                ApiError::new(status, e.to_string())
+            })?
+        }
+        _ => {
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "give either `dataset` (inline) or `runs` (stored run ids), not both",
+            ));
+        }
+    };
+    let root = s.runs.data_dir().join("discrepancy");
+    // The fit is CPU work of up to seconds: off the async workers.
+    let r = tokio::task::spawn_blocking(move || {
+        crate::discrepancy::run_inline(&root, &dataset, req.seed)
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    r.map(Json).map_err(|e| {
+        let status = if e.is_bad_input() {
+            StatusCode::UNPROCESSABLE_ENTITY
+        } else {
+            StatusCode::INTERNAL_SERVER_ERROR
+        };
+        ApiError::new(status, e.to_string())
+    })
+}
+
+#[utoipa::path(get, path = "/api/v1/discrepancy/{id}/{file}", tag = "runs", summary = "A file of a discrepancy report",
+    params(("id" = String, Path, description = "The report's `id`"), ("file" = String, Path, description = "`report.json`, `report.md` or `fit.svg`")),
+    responses((status = 200, description = "The file", body = String), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn discrepancy_file(
+    State(s): State<AppState>,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let content_type = match file.as_str() {
+        "report.json" => "application/json",
+        "report.md" => "text/markdown; charset=utf-8",
+        "fit.svg" => "image/svg+xml",
+        _ => {
+            return Err(ApiError::not_found(format_args!(
+                "report file {file:?} (report.json, report.md or fit.svg)"
+            )));
+        }
+    };
+    if id.is_empty() || !id.bytes().all(|b| b.is_ascii_digit() || b == b'-') {
+        return Err(ApiError::not_found(format_args!(
+            "discrepancy report {id:?}"
+        )));
+    }
+    let path = s
+        .runs
+        .data_dir()
+        .join("discrepancy")
+        .join(&id)
+        .join("report")
+        .join(&file);
+    match tokio::fs::read(&path).await {
+        Ok(bytes) => Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(
+            format_args!("discrepancy report {id:?}"),
+        )),
+        Err(e) => Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("cannot read {}: {e}", path.display()),
+        )),
+    }
+}

@@ -1,0 +1,141 @@
+//! Multi-layer prints.
+
+use super::*;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+/// The routes of this resource, each with its OpenAPI description.
+pub(super) fn routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(list, create))
+        .routes(routes!(get_one))
+        .routes(routes!(continue_print))
+        .routes(routes!(pause))
+        .routes(routes!(resume))
+        .routes(routes!(cancel))
+}
+use crate::jobs::PrintRecord;
+
+/// Body of `POST /api/v1/prints`.
+#[derive(Debug, serde::Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub(super) struct PrintRequest {
+    /// Number of layers, 1–100000.
+    layers: u32,
+    /// Blade velocity, mm/s.
+    velocity_mm_s: f64,
+    /// Layer thickness, µm.
+    layer_um: f64,
+    /// Pass length, mm (the configured travel if absent).
+    travel_mm: Option<f64>,
+    /// Blade height, µm (the configured one if absent).
+    blade_height_um: Option<f64>,
+    /// Wait after each layer instead of a `continue` call, s.
+    dwell_s: Option<f64>,
+}
+
+/// Most layers in one print.
+const MAX_LAYERS: u32 = 100_000;
+
+#[utoipa::path(post, path = "/api/v1/prints", tag = "prints", summary = "Queue a print",
+    request_body = PrintRequest,
+    responses((status = 201, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+pub(super) async fn create(
+    State(s): State<AppState>,
+    body: Result<Json<PrintRequest>, JsonRejection>,
+) -> Result<Response, ApiError> {
+    let Json(req) = body?;
+    let bad = ApiError::invalid;
+    if !(1..=MAX_LAYERS).contains(&req.layers) {
+        return Err(bad(
+            "layers",
+            format!("layers = {}: must be in 1..={MAX_LAYERS}", req.layers),
+        ));
+    }
+    if let Some(d) = req.dwell_s {
+        if !(d.is_finite() && (0.0..=86_400.0).contains(&d)) {
+            return Err(bad(
+                "dwell_s",
+                format!("dwell_s = {d}: must be in 0..=86400 s"),
+            ));
+        }
+    }
+    let recoat = RecoatRequest {
+        velocity_mm_s: req.velocity_mm_s,
+        layer_um: req.layer_um,
+        travel_mm: req.travel_mm,
+        blade_height_um: req.blade_height_um,
+        queue: true,
+    };
+    let params = recoat
+        .validate(&s.config, s.max_level_um)
+        .map_err(|e| bad(e.field, e.to_string()))?;
+    let p = s.jobs.create_print(req.layers, params, req.dwell_s)?;
+    let location = format!("/api/v1/prints/{}", p.id);
+    Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(p)).into_response())
+}
+
+fn print_id(raw: &str) -> Result<u64, ApiError> {
+    raw.parse()
+        .map_err(|_| ApiError::not_found(format_args!("print {raw:?}")))
+}
+
+#[utoipa::path(get, path = "/api/v1/prints/{id}", tag = "prints", summary = "One print",
+    params(("id" = u64, Path, description = "Print id")),
+    responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+pub(super) async fn get_one(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Json<PrintRecord>, ApiError> {
+    Ok(Json(s.jobs.print(print_id(&raw)?)?))
+}
+
+#[utoipa::path(get, path = "/api/v1/prints", tag = "prints", summary = "The newest 100 prints",
+    responses((status = 200, description = "`{prints}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+pub(super) async fn list(State(s): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
+    Ok(Json(json!({ "prints": s.jobs.prints(100)? })))
+}
+
+#[utoipa::path(post, path = "/api/v1/prints/{id}/continue", tag = "prints", summary = "The layer is exposed: start the next",
+    params(("id" = u64, Path, description = "Print id")),
+    responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+pub(super) async fn continue_print(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Json<PrintRecord>, ApiError> {
+    let id = print_id(&raw)?;
+    Ok(Json(s.jobs.continue_print(id)?))
+}
+
+#[utoipa::path(post, path = "/api/v1/prints/{id}/pause", tag = "prints", summary = "Pause between layers",
+    params(("id" = u64, Path, description = "Print id")),
+    responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+pub(super) async fn pause(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Json<PrintRecord>, ApiError> {
+    let id = print_id(&raw)?;
+    Ok(Json(s.jobs.pause(id)?))
+}
+
+#[utoipa::path(post, path = "/api/v1/prints/{id}/resume", tag = "prints", summary = "Resume a paused print",
+    params(("id" = u64, Path, description = "Print id")),
+    responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+pub(super) async fn resume(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Json<PrintRecord>, ApiError> {
+    let id = print_id(&raw)?;
+    Ok(Json(s.jobs.resume(id)?))
+}
+
+#[utoipa::path(post, path = "/api/v1/prints/{id}/cancel", tag = "prints", summary = "Cancel a print",
+    params(("id" = u64, Path, description = "Print id")),
+    responses((status = 200, description = "The print", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+pub(super) async fn cancel(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Json<PrintRecord>, ApiError> {
+    let id = print_id(&raw)?;
+    Ok(Json(s.jobs.cancel(id).await?))
+}

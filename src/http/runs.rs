@@ -1,0 +1,191 @@
+//! The run history: listings with cursors, one run, its trace.
+
+use super::*;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+/// The routes of this resource, each with its OpenAPI description.
+pub(super) fn routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(get_recoat))
+        .routes(routes!(get_recoat_trace))
+        .routes(routes!(list_runs))
+        .routes(routes!(get_run))
+        .routes(routes!(get_trace))
+}
+
+/// Query of `GET /api/v1/runs`.
+#[derive(Debug, serde::Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+struct RunsQuery {
+    /// Only runs of this kind (`recoat`, `print_layer`, `sequence`, …).
+    kind: Option<String>,
+    /// Only runs in this state.
+    status: Option<String>,
+    /// Only runs created at or after this time (RFC 3339, or a date).
+    since: Option<String>,
+    /// Runs per page, 1–1000 (100).
+    limit: Option<String>,
+    /// The previous page's `next_cursor`.
+    cursor: Option<String>,
+}
+
+/// Most runs on one page.
+const MAX_PAGE: usize = 1000;
+
+#[utoipa::path(get, path = "/api/v1/runs", tag = "runs", summary = "The run history, newest first",
+    params(RunsQuery),
+    responses((status = 200, description = "`{runs, next_cursor}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn list_runs(
+    State(s): State<AppState>,
+    q: Result<axum::extract::Query<RunsQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let q = q
+        .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, e.body_text()))?
+        .0;
+    let bad = ApiError::invalid;
+    let state = q
+        .status
+        .as_deref()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            serde_json::from_value::<crate::runs::RunState>(json!(v)).map_err(|_| {
+                bad(
+                    "status",
+                    format!(
+                        "status = {v:?}: must be one of queued, running, completed, aborted, fault, disconnected, collision, interrupted"
+                    ),
+                )
+            })
+        })
+        .transpose()?;
+    let limit = match q.limit.as_deref().filter(|v| !v.is_empty()) {
+        None => 100,
+        Some(v) => v
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=MAX_PAGE).contains(n))
+            .ok_or_else(|| {
+                bad(
+                    "limit",
+                    format!("limit = {v:?}: must be an integer in 1..={MAX_PAGE}"),
+                )
+            })?,
+    };
+    let before_id = q
+        .cursor
+        .as_deref()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            v.parse::<u64>().map_err(|_| {
+                bad(
+                    "cursor",
+                    format!("cursor = {v:?}: use the next_cursor of the previous page"),
+                )
+            })
+        })
+        .transpose()?;
+    let since = q
+        .since
+        .as_deref()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            // A bare date means its midnight, UTC.
+            let full = if v.len() == 10 {
+                format!("{v}T00:00:00Z")
+            } else {
+                v.to_string()
+            };
+            humantime::parse_rfc3339_weak(&full)
+                .map(|t| humantime::format_rfc3339_millis(t).to_string())
+                .map_err(|e| {
+                    bad(
+                        "since",
+                        format!("since = {v:?}: {e} (RFC 3339, e.g. 2026-12-01T00:00:00Z)"),
+                    )
+                })
+        })
+        .transpose()?;
+    let query = crate::runs::RunQuery {
+        kind: q.kind.filter(|k| !k.is_empty()),
+        state,
+        since,
+        before_id,
+        limit,
+    };
+    let runs = s
+        .runs
+        .list(&query)
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    let next_cursor = (runs.len() == limit)
+        .then(|| runs.last().map(|r| r.id.to_string()))
+        .flatten();
+    Ok(Json(json!({ "runs": runs, "next_cursor": next_cursor })))
+}
+
+fn run_id(raw: &str) -> Result<u64, ApiError> {
+    raw.parse()
+        .map_err(|_| ApiError::not_found(format_args!("recoat {raw:?}")))
+}
+
+#[utoipa::path(get, path = "/api/v1/recoats/{id}", tag = "runs", summary = "One recoat run",
+    params(("id" = u64, Path, description = "Run id")),
+    responses((status = 200, description = "The run record", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn get_recoat(state: State<AppState>, id: Path<String>) -> Result<Json<RunRecord>, ApiError> {
+    run_record(state, id).await
+}
+
+#[utoipa::path(get, path = "/api/v1/runs/{id}", tag = "runs", summary = "One run of any kind",
+    params(("id" = u64, Path, description = "Run id")),
+    responses((status = 200, description = "The run record", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn get_run(state: State<AppState>, id: Path<String>) -> Result<Json<RunRecord>, ApiError> {
+    run_record(state, id).await
+}
+
+async fn run_record(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Json<RunRecord>, ApiError> {
+    let id = run_id(&raw)?;
+    s.runs
+        .get(id)
+        .map(Json)
+        .ok_or_else(|| ApiError::not_found(format_args!("recoat {id}")))
+}
+
+#[utoipa::path(get, path = "/api/v1/recoats/{id}/trace", tag = "runs", summary = "A recoat's force trace",
+    params(("id" = u64, Path, description = "Run id")),
+    responses((status = 200, description = "The trace CSV", content_type = "text/csv", body = String), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn get_recoat_trace(state: State<AppState>, id: Path<String>) -> Result<Response, ApiError> {
+    trace_csv(state, id).await
+}
+
+#[utoipa::path(get, path = "/api/v1/runs/{id}/trace", tag = "runs", summary = "A run's force trace",
+    params(("id" = u64, Path, description = "Run id")),
+    responses((status = 200, description = "The trace CSV", content_type = "text/csv", body = String), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn get_trace(state: State<AppState>, id: Path<String>) -> Result<Response, ApiError> {
+    trace_csv(state, id).await
+}
+
+async fn trace_csv(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = run_id(&raw)?;
+    if s.runs.get(id).is_none() {
+        return Err(ApiError::not_found(format_args!("recoat {id}")));
+    }
+    match tokio::fs::read(s.runs.trace_path(id)).await {
+        Ok(bytes) => {
+            Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], bytes).into_response())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(
+            format_args!("trace of recoat {id} (recording has not started)"),
+        )),
+        Err(e) => Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("cannot read the trace of recoat {id}: {e}"),
+        )),
+    }
+}
