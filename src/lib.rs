@@ -21,7 +21,6 @@ pub mod plot;
 pub mod positioner;
 pub mod recoat;
 pub mod runs;
-pub mod sequence;
 pub mod study;
 pub mod trace;
 

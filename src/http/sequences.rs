@@ -12,7 +12,7 @@ pub(super) fn routes() -> OpenApiRouter<AppState> {
         .routes(routes!(confirm))
         .routes(routes!(cancel))
 }
-use crate::sequence::{Plan, Progress};
+use crate::jobs::sequence::{Plan, Progress};
 
 /// JSON body of `POST /api/v1/sequences` (a TOML body is the file itself).
 #[derive(Debug, serde::Deserialize, utoipa::ToSchema)]
