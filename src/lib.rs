@@ -8,7 +8,6 @@ pub mod blade;
 pub mod calseq;
 pub mod cli;
 pub mod config;
-pub mod ctl;
 pub mod dashboard;
 pub mod discrepancy;
 pub mod force;

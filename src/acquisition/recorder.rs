@@ -143,19 +143,15 @@ pub fn read_raw(path: &Path) -> std::io::Result<Vec<(u64, f64, f64, u64, Vec<[f3
     Ok(out)
 }
 
-/// Writes `value` as JSON to `path` atomically (temporary file + rename).
+/// Writes `value` as pretty JSON to `path` through the one atomic writer
+/// ([`crate::fsutil::write_atomic`]).
 ///
 /// # Errors
-/// I/O errors.
+/// I/O errors (the message names `path`).
 pub fn write_json_atomic(path: &Path, value: &impl Serialize) -> std::io::Result<()> {
-    let tmp = path.with_extension("json.tmp");
     let text = serde_json::to_vec_pretty(value).map_err(std::io::Error::other)?;
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(&text)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path)
+    crate::fsutil::write_atomic(path, &text)
+        .map_err(|e| std::io::Error::new(e.source.kind(), e.to_string()))
 }
 
 fn record(

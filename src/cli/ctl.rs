@@ -1,5 +1,5 @@
 //! `recoater ctl …`: the commands that talk to a running daemon over its
-//! REST API (the client itself is [`crate::ctl`]).
+//! REST API (the client itself is [`super::client`]).
 
 use std::path::PathBuf;
 
@@ -96,13 +96,13 @@ pub enum CtlCmd {
 /// Runs `recoater ctl …` against the daemon at `url`.
 ///
 /// # Errors
-/// A [`Failure`] with the exit code [`crate::ctl`] gives.
+/// A [`Failure`] with the exit code [`super::client`] gives.
 pub fn run(url: &str, token: Option<String>, c: CtlCmd) -> Result<String, Failure> {
     run_inner(url, token, c).map_err(|(code, message)| Failure { code, message })
 }
 
 fn run_inner(url: &str, token: Option<String>, c: CtlCmd) -> Result<String, (u8, String)> {
-    use crate::ctl;
+    use super::client as ctl;
     if let CtlCmd::Watch { count } = c {
         return ctl::watch(url, token.as_deref(), count);
     }

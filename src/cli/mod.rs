@@ -3,6 +3,7 @@
 //! commands call library functions, which return typed errors; each
 //! submodule maps those to a [`Failure`].
 
+pub mod client;
 pub mod ctl;
 pub mod dem;
 pub mod discrepancy;

@@ -149,10 +149,9 @@ impl Cache {
         if let Some(dir) = &self.dir {
             let vals: Vec<Option<f64>> = v.iter().map(|x| x.is_finite().then_some(*x)).collect();
             let _ = std::fs::create_dir_all(dir);
-            let tmp = dir.join(format!("{key}.json.tmp{}", std::process::id()));
-            if std::fs::write(&tmp, serde_json::to_string(&vals).unwrap_or_default()).is_ok() {
-                let _ = std::fs::rename(&tmp, dir.join(format!("{key}.json")));
-            }
+            // A cache: a failed write only costs a recomputation later.
+            let text = serde_json::to_string(&vals).unwrap_or_default();
+            let _ = crate::fsutil::write_atomic(&dir.join(format!("{key}.json")), text.as_bytes());
         }
     }
 }
