@@ -257,3 +257,28 @@ impl<'c> DemRuns<'c> {
         (mu, var * factor)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cached_result_is_read_back_by_another_cache_on_the_same_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let cache = Cache::new(Some(dir.path().join("dem")));
+        cache.put("k", [1.5, f64::NAN, -2.0, 0.0, 3.25]);
+        // A fresh cache (another process) finds it on disk, NaN kept as
+        // "no value", and no temporary file is left beside it.
+        let back = Cache::new(Some(dir.path().join("dem")))
+            .get("k")
+            .expect("on disk");
+        assert_eq!(back[0], 1.5);
+        assert!(back[1].is_nan());
+        assert_eq!(&back[2..], &[-2.0, 0.0, 3.25]);
+        let names: Vec<_> = std::fs::read_dir(dir.path().join("dem"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        assert_eq!(names, ["k.json"]);
+    }
+}
