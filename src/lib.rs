@@ -147,7 +147,8 @@ pub async fn serve(
 ) -> Result<(), ServeError> {
     let config = Arc::new(config);
     // Refuse a calibration file that cannot be used before anything starts.
-    force::ForceModel::from_config(&config.calibration).map_err(ServeError::Backend)?;
+    force::ForceModel::from_config(&config.calibration)
+        .map_err(|e| ServeError::Backend(e.to_string()))?;
     let runs = Arc::new(RunStore::open(&config.daemon.data_dir)?);
     let blade =
         blade::Blade::load(&config, &config.daemon.data_dir).map_err(ServeError::Backend)?;

@@ -227,3 +227,35 @@ fn json_logs_show_the_closed_run_and_the_safe_state_after_sigterm() {
     assert_eq!(end["fields"]["right_v"], 0.0, "{end}");
     assert_eq!(end["fields"]["axis_velocity_mm_s"], 0.0, "{end}");
 }
+
+/// A calibration file that is not a calibration stops the daemon before
+/// anything starts, and the message names the file.
+#[test]
+fn an_unusable_calibration_file_stops_the_daemon_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cal = dir.path().join("cal.json");
+    std::fs::write(&cal, "{ not json").unwrap();
+    let cfg = dir.path().join("cal.toml");
+    std::fs::write(
+        &cfg,
+        format!("[calibration]\nfile = {:?}\n", cal.to_str().unwrap()),
+    )
+    .unwrap();
+    let data = dir.path().join("data");
+    let out = recoater(&[
+        "serve",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--port",
+        "0",
+        "--data-dir",
+        data.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("calibration file") && err.contains(cal.to_str().unwrap()),
+        "{err}"
+    );
+    assert!(!data.exists(), "a refused start creates nothing");
+}

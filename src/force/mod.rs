@@ -457,23 +457,51 @@ pub enum ForceModel {
     Matrix(Box<Calibration>),
 }
 
+/// The configured calibration file cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationFileError {
+    /// It cannot be read.
+    #[error("calibration file {}: {source}", path.display())]
+    Read {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What the operating system said.
+        source: std::io::Error,
+    },
+    /// It is not a calibration.
+    #[error("calibration file {}: {source}", path.display())]
+    Parse {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong with it.
+        source: serde_json::Error,
+    },
+}
+
 impl ForceModel {
     /// The configured model: the calibration file if one is named, else the
     /// combined transfer functions.
     ///
     /// # Errors
-    /// A message naming the file if it cannot be read or parsed.
-    pub fn from_config(c: &crate::config::CalibrationConfig) -> Result<Self, String> {
+    /// [`CalibrationFileError`] naming the file if it cannot be read or
+    /// parsed.
+    pub fn from_config(c: &crate::config::CalibrationConfig) -> Result<Self, CalibrationFileError> {
         match &c.file {
             None => Ok(ForceModel::Combined {
                 normal_uv_per_n: c.normal_uv_per_n,
                 shear_uv_per_n: c.shear_uv_per_n,
             }),
             Some(f) => {
-                let text = std::fs::read_to_string(f)
-                    .map_err(|e| format!("calibration file {}: {e}", f.display()))?;
-                let cal: Calibration = serde_json::from_str(&text)
-                    .map_err(|e| format!("calibration file {}: {e}", f.display()))?;
+                let text =
+                    std::fs::read_to_string(f).map_err(|source| CalibrationFileError::Read {
+                        path: f.clone(),
+                        source,
+                    })?;
+                let cal: Calibration =
+                    serde_json::from_str(&text).map_err(|source| CalibrationFileError::Parse {
+                        path: f.clone(),
+                        source,
+                    })?;
                 Ok(ForceModel::Matrix(Box::new(cal)))
             }
         }
