@@ -16,13 +16,9 @@ fn recoater(args: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
-#[test]
-fn a_bad_config_stops_the_daemon_with_the_key_and_range() {
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = dir.path().join("bad.toml");
-    std::fs::write(&cfg, "[axis]\nmax_velocity_mm_s = 250.0\n").unwrap();
-    let data = dir.path().join("data");
-    let out = recoater(&[
+/// `recoater serve` with `cfg` and `data` on a free port, to its exit.
+fn serve(cfg: &std::path::Path, data: &std::path::Path) -> std::process::Output {
+    recoater(&[
         "serve",
         "--config",
         cfg.to_str().unwrap(),
@@ -30,7 +26,16 @@ fn a_bad_config_stops_the_daemon_with_the_key_and_range() {
         "0",
         "--data-dir",
         data.to_str().unwrap(),
-    ]);
+    ])
+}
+
+#[test]
+fn a_bad_config_stops_the_daemon_with_the_key_and_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("bad.toml");
+    std::fs::write(&cfg, "[axis]\nmax_velocity_mm_s = 250.0\n").unwrap();
+    let data = dir.path().join("data");
+    let out = serve(&cfg, &data);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -242,15 +247,7 @@ fn an_unusable_calibration_file_stops_the_daemon_naming_it() {
     )
     .unwrap();
     let data = dir.path().join("data");
-    let out = recoater(&[
-        "serve",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--port",
-        "0",
-        "--data-dir",
-        data.to_str().unwrap(),
-    ]);
+    let out = serve(&cfg, &data);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(

@@ -189,9 +189,17 @@ impl RunStore {
     pub async fn wait_final(&self, id: u64) -> Option<RunRecord> {
         let mut ended = self.ended.subscribe();
         loop {
-            let r = self.get(id)?;
-            if r.state.is_final() {
-                return Some(r);
+            let found = {
+                let db = self.lock();
+                self.read(&db, id)
+            };
+            match found {
+                Ok(Some(r)) if r.state.is_final() => return Some(r),
+                Ok(None) => return None,
+                Ok(Some(_)) => {}
+                // Not a reason to give up on the run: look again at the
+                // next change.
+                Err(e) => tracing::error!(run = id, "{e}"),
             }
             // The sender lives as long as the store.
             if ended.changed().await.is_err() {
