@@ -19,6 +19,7 @@ pub mod metrics;
 pub mod plot;
 pub mod positioner;
 pub mod recoat;
+pub mod repose_fit;
 pub mod runs;
 pub mod study;
 pub mod trace;

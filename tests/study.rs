@@ -316,6 +316,12 @@ fn bad_study_files_are_refused_before_anything_runs() {
         ("column_height_um = 500", "seed = 3", "seed"),
         ("x = \"surface_energy\"", "x = \"layer_um\"", "layer_um"),
         ("[0.0, 0.5, 1.0]", "[\"lots\"]", "surface-energy"),
+        // The funnel has no column.
+        (
+            "scenario = \"repose\"",
+            "scenario = \"funnel\"",
+            "column-height",
+        ),
     ]
     .iter()
     .enumerate()
@@ -331,6 +337,16 @@ fn bad_study_files_are_refused_before_anything_runs() {
         );
         assert!(!out.exists(), "{to}: wrote {}", out.display());
     }
+    let funnel = write(
+        dir.path(),
+        "square.toml",
+        "name = \"f\"\nscenario = \"funnel\"\nmetrics = [\"angle_deg\"]\n[fixed]\nsquare = 3\n[sweep]\nsurface_energy = [0.5, 1.0]\n",
+    );
+    let out = dir.path().join("square");
+    let o = sweep(&funnel, &out, &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("'3' for '--square"), "{}", text(&o));
+    assert!(!out.exists());
 }
 
 /// The studies shipped in config/studies/ are valid and have the sizes

@@ -1,5 +1,5 @@
-//! The two scenarios as people set them up — the settings of `recoater dem
-//! recoat|repose` and of a parameter study's points — checked into one
+//! The scenarios as people set them up — the settings of `recoater dem
+//! recoat|repose|funnel` and of a parameter study's points — checked into one
 //! [`Scenario`] that runs, and the report of what it measured.
 //!
 //! Settings are named as the command line names them (`layer-um`), and
@@ -8,7 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::funnel::{Bed, FunnelParams};
+use crate::funnel::{Bed, FunnelParams, FunnelReport, FunnelResult, run_funnel};
 use crate::recoat::{RecoatParams, RecoatResult, run_recoat};
 use crate::repose::{ReposeParams, ReposeResult, run_repose};
 use crate::scenario::{ParamError, Progress};
@@ -23,6 +23,8 @@ pub enum ScenarioKind {
     Recoat,
     /// Angle of repose of a lifted column (`recoater dem repose`).
     Repose,
+    /// Angle of repose from the thesis's funnel (`recoater dem funnel`).
+    Funnel,
 }
 
 impl ScenarioKind {
@@ -31,6 +33,7 @@ impl ScenarioKind {
         match self {
             ScenarioKind::Recoat => "recoat",
             ScenarioKind::Repose => "repose",
+            ScenarioKind::Funnel => "funnel",
         }
     }
 
@@ -57,6 +60,16 @@ impl ScenarioKind {
                 "particles",
                 "particles_on_platform",
                 "steps",
+            ],
+            ScenarioKind::Funnel => &[
+                "angle_deg",
+                "base_angle_deg",
+                "height_um",
+                "complete",
+                "particles",
+                "particles_on_platform",
+                "steps",
+                "simulated_s",
             ],
         }
     }
@@ -449,6 +462,8 @@ pub enum Settings {
     Recoat(RecoatSettings),
     /// An angle-of-repose run.
     Repose(ReposeSettings),
+    /// A funnel angle-of-repose run.
+    Funnel(FunnelSettings),
 }
 
 /// One setting, to be assigned: the kinds of value a setting takes.
@@ -464,6 +479,8 @@ pub enum Field<'a> {
     Threads(&'a mut usize),
     /// Text (the sieve range).
     Text(&'a mut String),
+    /// A switch (`true` or `false`).
+    Flag(&'a mut bool),
 }
 
 impl Settings {
@@ -472,6 +489,7 @@ impl Settings {
         match kind {
             ScenarioKind::Recoat => Settings::Recoat(RecoatSettings::default()),
             ScenarioKind::Repose => Settings::Repose(ReposeSettings::default()),
+            ScenarioKind::Funnel => Settings::Funnel(FunnelSettings::default()),
         }
     }
 
@@ -480,6 +498,7 @@ impl Settings {
         match self {
             Settings::Recoat(_) => ScenarioKind::Recoat,
             Settings::Repose(_) => ScenarioKind::Repose,
+            Settings::Funnel(_) => ScenarioKind::Funnel,
         }
     }
 
@@ -488,6 +507,7 @@ impl Settings {
         match self {
             Settings::Recoat(s) => &mut s.common,
             Settings::Repose(s) => &mut s.common,
+            Settings::Funnel(s) => &mut s.common,
         }
     }
 
@@ -521,6 +541,20 @@ impl Settings {
                 "seed",
                 "threads",
             ],
+            ScenarioKind::Funnel => &[
+                "platform-um",
+                "outlet-um",
+                "square",
+                "lift-velocity-mm-s",
+                "relax-ms",
+                "powder",
+                "surface-energy",
+                "rolling",
+                "friction",
+                "width-um",
+                "seed",
+                "threads",
+            ],
         }
     }
 
@@ -543,6 +577,14 @@ impl Settings {
                 "relax-ms" => Field::Number(&mut s.relax_ms),
                 _ => return common_field(&mut s.common, name),
             }),
+            Settings::Funnel(s) => Some(match name {
+                "platform-um" => Field::Number(&mut s.platform_um),
+                "outlet-um" => Field::Number(&mut s.outlet_um),
+                "square" => Field::Flag(&mut s.square),
+                "lift-velocity-mm-s" => Field::Number(&mut s.lift_velocity_mm_s),
+                "relax-ms" => Field::Number(&mut s.relax_ms),
+                _ => return common_field(&mut s.common, name),
+            }),
         }
     }
 
@@ -554,6 +596,7 @@ impl Settings {
         Ok(match self {
             Settings::Recoat(s) => Scenario::Recoat(s.params()?),
             Settings::Repose(s) => Scenario::Repose(s.params()?),
+            Settings::Funnel(s) => Scenario::Funnel(s.params()?),
         })
     }
 }
@@ -578,6 +621,8 @@ pub enum Scenario {
     Recoat(RecoatParams),
     /// Angle of repose.
     Repose(ReposeParams),
+    /// Angle of repose from the funnel.
+    Funnel(FunnelParams),
 }
 
 /// What a scenario produced.
@@ -587,6 +632,8 @@ pub enum Outcome {
     Recoat(RecoatResult),
     /// A heap.
     Repose(ReposeResult),
+    /// A heap from the funnel.
+    Funnel(FunnelResult),
 }
 
 impl Scenario {
@@ -595,6 +642,7 @@ impl Scenario {
         match self {
             Scenario::Recoat(_) => ScenarioKind::Recoat,
             Scenario::Repose(_) => ScenarioKind::Repose,
+            Scenario::Funnel(_) => ScenarioKind::Funnel,
         }
     }
 
@@ -606,6 +654,7 @@ impl Scenario {
         Ok(match self {
             Scenario::Recoat(p) => Outcome::Recoat(run_recoat(p, progress)?),
             Scenario::Repose(p) => Outcome::Repose(run_repose(p, progress)?),
+            Scenario::Funnel(p) => Outcome::Funnel(run_funnel(p, progress)?),
         })
     }
 }
@@ -675,6 +724,8 @@ pub enum Report<'a> {
     Recoat(RecoatReport<'a>),
     /// An angle-of-repose run's.
     Repose(ReposeReport<'a>),
+    /// A funnel run's.
+    Funnel(FunnelReport<'a>),
 }
 
 impl<'a> From<&'a RecoatResult> for RecoatReport<'a> {
@@ -721,6 +772,7 @@ impl Outcome {
         match self {
             Outcome::Recoat(r) => Report::Recoat(r.into()),
             Outcome::Repose(r) => Report::Repose(r.into()),
+            Outcome::Funnel(r) => Report::Funnel(r.into()),
         }
     }
 }
@@ -731,7 +783,11 @@ mod tests {
 
     #[test]
     fn every_named_setting_can_be_set_and_no_other() {
-        for kind in [ScenarioKind::Recoat, ScenarioKind::Repose] {
+        for kind in [
+            ScenarioKind::Recoat,
+            ScenarioKind::Repose,
+            ScenarioKind::Funnel,
+        ] {
             let mut s = Settings::new(kind);
             for name in Settings::names(kind) {
                 assert!(s.field(name).is_some(), "{name}");

@@ -30,12 +30,38 @@ pub enum DemCmd {
     /// square platform while the heap builds up; writes `metrics.json` and
     /// the side view's silhouette `profile.csv` in `--out`.
     Funnel(FunnelArgs),
+    /// The surface energy that makes the DEM's angles of repose match
+    /// measured ones: fitted to finished funnel (or repose) studies that
+    /// sweep `surface_energy`; writes `calibration.json` and
+    /// `calibration.svg` in `--out` (docs/dem.md).
+    Calibrate(CalibrateArgs),
     /// A parameter study: every point of a study file (docs/studies.md),
     /// on this machine or on a Slurm cluster, into `--out`.
     Sweep(SweepArgs),
     /// One task of a study (what the executors run; not for people).
     #[command(hide = true)]
     SweepTask(TaskArgs),
+}
+
+/// Flags of `recoater dem calibrate`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CalibrateArgs {
+    /// Finished study directories (`recoater dem sweep … --out DIR`) of
+    /// the funnel or repose scenario that sweep `surface_energy`; runs of
+    /// the same powder, surface energy and rolling resistance are pooled.
+    #[arg(required = true)]
+    pub studies: Vec<PathBuf>,
+    /// Measured angles: CSV `powder,angle_deg,sd_deg,n[,simulated_as,gamma_factor]`
+    /// (config/repose-thesis.csv holds the thesis's).
+    #[arg(long)]
+    pub measured: PathBuf,
+    /// What is compared: `angle_deg` (the flanks' steepest slope, as the
+    /// thesis measured) or `base_angle_deg` (the fixed-base angle).
+    #[arg(long, default_value = "angle_deg", value_parser = ["angle_deg", "base_angle_deg"])]
+    pub metric: String,
+    /// Output directory (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 /// Powder and contact flags shared by both scenarios.
@@ -281,6 +307,15 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
     match cmd {
         DemCmd::Sweep(a) => super::study::sweep(a),
         DemCmd::SweepTask(a) => super::study::task(a),
+        DemCmd::Calibrate(a) => {
+            use crate::repose_fit::CalibrateError as E;
+            crate::repose_fit::calibrate(&a.studies, &a.measured, &a.metric, &a.out)
+                .map(|(_, line)| line)
+                .map_err(|e| match e {
+                    E::Write(_) | E::Plot(_) => other(e),
+                    _ => bad(e),
+                })
+        }
         DemCmd::Recoat(a) => {
             let p = a.settings().params().map_err(bad)?;
             let mut line = ProgressLine::new();

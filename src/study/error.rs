@@ -46,6 +46,9 @@ pub enum ParseError {
     /// Not a whole number.
     #[error(transparent)]
     Int(#[from] std::num::ParseIntError),
+    /// Neither `true` nor `false`.
+    #[error(transparent)]
+    Bool(#[from] std::str::ParseBoolError),
 }
 
 /// The placeholder the command line's help shows for a flag's value.

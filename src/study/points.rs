@@ -34,6 +34,7 @@ fn assign(s: &mut Settings, key: &str, value: &toml::Value) -> Result<(), PointE
         Some(Field::Count(v)) => *v = parse(&flag, &text)?,
         Some(Field::Threads(v)) => *v = parse(&flag, &text)?,
         Some(Field::Text(v)) => *v = text,
+        Some(Field::Flag(v)) => *v = parse(&flag, &text)?,
     }
     Ok(())
 }

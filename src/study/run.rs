@@ -211,7 +211,8 @@ pub fn task(dir: &Path, number: usize) -> Result<String, StudyError> {
     match outcome {
         Ok(map) => {
             for (k, v) in map {
-                if let Some(x) = v.as_f64() {
+                // A yes/no measure (the funnel's `complete`) as 1 or 0.
+                if let Some(x) = v.as_f64().or(v.as_bool().map(f64::from)) {
                     r.metrics.insert(k, x);
                 }
             }
