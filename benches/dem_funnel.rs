@@ -76,6 +76,9 @@ impl Point {
     fn angle(&self) -> (f64, f64) {
         mean_se(&self.runs.iter().map(|r| r.angle_deg).collect::<Vec<_>>())
     }
+    fn steepest(&self) -> (f64, f64) {
+        mean_se(&self.runs.iter().map(|r| r.steepest_deg).collect::<Vec<_>>())
+    }
     fn base(&self) -> (f64, f64) {
         mean_se(
             &self
@@ -195,6 +198,8 @@ fn read_csv(path: &Path) -> Vec<(usize, FunnelResult)> {
         "wall_time_s",
     ]
     .map(col);
+    // Written since the steepest slope was measured; NaN in older files.
+    let steepest = header.iter().position(|h| *h == "steepest_deg");
     lines
         .enumerate()
         .map(|(k, line)| {
@@ -216,6 +221,8 @@ fn read_csv(path: &Path) -> Vec<(usize, FunnelResult)> {
                 angle_deg: num(4),
                 flanks_deg: Vec::new(),
                 base_angle_deg: num(5),
+                steepest_deg: steepest.and_then(|i| f[i].parse().ok()).unwrap_or(f64::NAN),
+                steepest_flanks_deg: Vec::new(),
                 height_um: num(6),
                 complete: f[cols[7]] == "true",
                 particles: num(8) as usize,
@@ -323,12 +330,12 @@ fn main() {
         }
     }
     let mut csv = String::from(
-        "platform_um,outlet_um,gamma_ratio,seed,angle_deg,base_angle_deg,height_um,complete,particles,particles_on_platform,wall_time_s\n",
+        "platform_um,outlet_um,gamma_ratio,seed,angle_deg,base_angle_deg,height_um,complete,particles,particles_on_platform,wall_time_s,steepest_deg\n",
     );
     for p in &points {
         for r in &p.runs {
             csv.push_str(&format!(
-                "{},{},{},{},{:.3},{:.3},{:.1},{},{},{},{:.1}\n",
+                "{},{},{},{},{:.3},{:.3},{:.1},{},{},{},{:.1},{:.3}\n",
                 p.platform_um,
                 r.params.outlet_um,
                 p.gamma,
@@ -339,7 +346,8 @@ fn main() {
                 r.complete,
                 r.particles,
                 r.particles_on_platform,
-                r.wall_time_s
+                r.wall_time_s,
+                r.steepest_deg
             ));
         }
     }
@@ -355,15 +363,16 @@ fn main() {
         }
     };
     println!(
-        "| platform µm | outlet µm | γ/γ0 | flank angle ° | fixed-base angle ° | incomplete | particles | wall s (mean per run, one core) |"
+        "| platform µm | outlet µm | γ/γ0 | flank angle ° | steepest slope ° | fixed-base angle ° | incomplete | particles | wall s (mean per run, one core) |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for p in &points {
         let (a, ase) = p.angle();
+        let (st, stse) = p.steepest();
         let (b, bse) = p.base();
         let n = p.runs.len() as f64;
         println!(
-            "| {:.0} | {:.0} | {} | {a:.1} ± {ase:.1} | {b:.1} ± {bse:.1} | {}/{} | {:.0} | {:.0} |",
+            "| {:.0} | {:.0} | {} | {a:.1} ± {ase:.1} | {st:.1} ± {stse:.1} | {b:.1} ± {bse:.1} | {}/{} | {:.0} | {:.0} |",
             p.platform_um,
             p.runs[0].params.outlet_um,
             p.gamma,

@@ -547,8 +547,9 @@ pub fn fit(m: &[Measured], curves: &[Curve], rolling: f64) -> Option<Fit> {
 /// Everything `recoater dem calibrate` writes to `calibration.json`.
 #[derive(Debug, Serialize)]
 pub struct Calibration {
-    /// The metric fitted (`angle_deg`: the flanks' steepest slope, as the
-    /// thesis measured; `base_angle_deg`: the fixed-base angle).
+    /// The metric fitted (`angle_deg`: a line through each flank;
+    /// `steepest_deg`: the flanks' steepest slope, as the thesis measured;
+    /// `base_angle_deg`: the fixed-base angle).
     pub metric: String,
     /// The measured powders.
     pub measured: Vec<Measured>,

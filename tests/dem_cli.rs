@@ -224,6 +224,28 @@ fn funnel_builds_a_heap_that_runs_off_both_edges() {
     let angle = m["angle_deg"].as_f64().unwrap();
     assert!((angle - 0.5 * (flanks[0] + flanks[1])).abs() < 1e-9);
     assert!(angle > 5.0 && angle < 70.0, "angle {angle}°");
+    // The thesis's measure, the steepest slope of each flank, is at least
+    // as steep as a line through the whole flank, and is what the summary
+    // line quotes.
+    let steepest = m["steepest_deg"].as_f64().unwrap();
+    let sides: Vec<f64> = m["steepest_flanks_deg"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(sides.len(), 2, "{m}");
+    assert!((steepest - 0.5 * (sides[0] + sides[1])).abs() < 1e-9);
+    for (s, f) in sides.iter().zip(&flanks) {
+        assert!(
+            *s >= f - 1.0 && *s < 85.0,
+            "steepest {s}° against the flank's {f}°"
+        );
+    }
+    assert!(
+        line.contains(&format!("steepest slope {steepest:.1}°")),
+        "{line}"
+    );
     // The silhouette spans the platform and its highest point is the
     // heap's height (the file keeps 0.01 µm).
     let text = std::fs::read_to_string(out.join("profile.csv")).unwrap();

@@ -182,6 +182,12 @@ pub struct FunnelResult {
     pub flanks_deg: Vec<f64>,
     /// Fixed-base angle, tan α = 2 H / L, degrees.
     pub base_angle_deg: f64,
+    /// The steepest slope of the flanks, degrees, as the thesis measured
+    /// its heaps (5.5.2): each flank's steepest run a quarter of the
+    /// half-platform wide (at least 4 d_max), all flanks averaged.
+    pub steepest_deg: f64,
+    /// Each flank's steepest slope, degrees, in the order of `flanks_deg`.
+    pub steepest_flanks_deg: Vec<f64>,
     /// Heap height, µm.
     pub height_um: f64,
     /// Whether powder ran off both edges before the funnel ran out of
@@ -212,6 +218,10 @@ pub struct FunnelReport<'a> {
     pub flanks_deg: &'a [f64],
     /// Fixed-base angle, degrees.
     pub base_angle_deg: f64,
+    /// Steepest slope of the flanks, degrees.
+    pub steepest_deg: f64,
+    /// Each flank's steepest slope, degrees.
+    pub steepest_flanks_deg: &'a [f64],
     /// Heap height, µm.
     pub height_um: f64,
     /// Whether powder ran off both edges.
@@ -236,6 +246,8 @@ impl<'a> From<&'a FunnelResult> for FunnelReport<'a> {
             angle_deg: r.angle_deg,
             flanks_deg: &r.flanks_deg,
             base_angle_deg: r.base_angle_deg,
+            steepest_deg: r.steepest_deg,
+            steepest_flanks_deg: &r.steepest_flanks_deg,
             height_um: r.height_um,
             complete: r.complete,
             particles: r.particles,
@@ -531,24 +543,33 @@ pub fn run_funnel(
         );
     }
     let mut flanks = Vec::new();
+    let mut steepest = Vec::new();
     let mut base = Vec::new();
+    let window = (0.125 * l).max(4.0 * dmax);
     for v in &views {
         let (_, left, right) = metrics::heap_angle_deg(v, -0.5 * l, 0.5 * l, dmax);
         flanks.extend([left, right]);
+        let (_, left, right) = metrics::steepest_flank_deg(v, -0.5 * l, 0.5 * l, dmax, window);
+        steepest.extend([left, right]);
         base.push(metrics::fixed_base_angle_deg(v, l, dmax));
     }
-    let finite: Vec<f64> = flanks.iter().copied().filter(|a| a.is_finite()).collect();
-    let angle = if finite.is_empty() {
-        f64::NAN
-    } else {
-        finite.iter().sum::<f64>() / finite.len() as f64
+    let mean_finite = |v: &[f64]| {
+        let finite: Vec<f64> = v.iter().copied().filter(|a| a.is_finite()).collect();
+        if finite.is_empty() {
+            f64::NAN
+        } else {
+            finite.iter().sum::<f64>() / finite.len() as f64
+        }
     };
+    let angle = mean_finite(&flanks);
     let height = view_y.iter().map(|q| q.1).fold(0.0f64, f64::max);
     Ok(FunnelResult {
         params: *params,
         angle_deg: angle,
         flanks_deg: flanks,
         base_angle_deg: base.iter().sum::<f64>() / base.len() as f64,
+        steepest_deg: mean_finite(&steepest),
+        steepest_flanks_deg: steepest,
         height_um: height * 1e6,
         complete,
         particles: sim.len(),

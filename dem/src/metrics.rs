@@ -239,9 +239,106 @@ pub fn heap_angle_deg(
     (mean, left, right)
 }
 
+/// The steepest slope of each flank of a heap's side view, degrees, as
+/// the thesis measured its heaps (5.5.2: the angle from the platform to
+/// the steepest slope of each side, both sides averaged): a least-squares
+/// line through every run of the flank `window_m` wide (at least four
+/// profile points), the steepest kept. The flanks are split at the peak
+/// and start `edge_m` inside the platform edges; the window keeps single
+/// particles from reading as slopes. Returns (mean, left, right); a flank
+/// with no window is NaN and the mean is then the other flank's.
+pub fn steepest_flank_deg(
+    profile: &[(f64, f64)],
+    x_min: f64,
+    x_max: f64,
+    edge_m: f64,
+    window_m: f64,
+) -> (f64, f64, f64) {
+    let inside: Vec<(f64, f64)> = profile
+        .iter()
+        .copied()
+        .filter(|(x, _)| *x >= x_min + edge_m && *x <= x_max - edge_m)
+        .collect();
+    let Some(ipk) = (0..inside.len()).max_by(|&a, &b| inside[a].1.total_cmp(&inside[b].1)) else {
+        return (f64::NAN, f64::NAN, f64::NAN);
+    };
+    let steepest = |pts: &[(f64, f64)]| -> f64 {
+        let mut best = f64::NAN;
+        let mut hi = 0;
+        for lo in 0..pts.len() {
+            while hi < pts.len() && pts[hi].0 - pts[lo].0 <= window_m {
+                hi += 1;
+            }
+            let w = &pts[lo..hi];
+            if w.len() < 4 || w[w.len() - 1].0 - w[0].0 < 0.5 * window_m {
+                continue;
+            }
+            let n = w.len() as f64;
+            let mx = w.iter().map(|p| p.0).sum::<f64>() / n;
+            let my = w.iter().map(|p| p.1).sum::<f64>() / n;
+            let sxy: f64 = w.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+            let sxx: f64 = w.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
+            let a = (sxy / sxx).abs().atan().to_degrees();
+            if a.is_finite() && (best.is_nan() || a > best) {
+                best = a;
+            }
+        }
+        best
+    };
+    let left = steepest(&inside[..=ipk]);
+    let right = steepest(&inside[ipk..]);
+    let mean = match (left.is_finite(), right.is_finite()) {
+        (true, true) => 0.5 * (left + right),
+        (true, false) => left,
+        (false, true) => right,
+        (false, false) => f64::NAN,
+    };
+    (mean, left, right)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A heap whose flanks are 40° at the foot and 20° near the top (a
+    /// rounded top, as a funnel's outlet leaves it): the steepest slope
+    /// reads 40° on both sides, where one line through the whole flank
+    /// reads in between; a saw-tooth of single particles on it does not
+    /// count as a slope when the window spans several teeth.
+    #[test]
+    fn the_steepest_slope_is_the_foot_of_a_rounded_heap() {
+        let (t40, t20) = (40f64.to_radians().tan(), 20f64.to_radians().tan());
+        // Half-width 1 mm: 40° for the outer 0.5 mm, 20° for the inner.
+        let h = |x: f64| {
+            let d = 1e-3 - x.abs();
+            if d <= 0.5e-3 {
+                d * t40
+            } else {
+                0.5e-3 * t40 + (d - 0.5e-3) * t20
+            }
+        };
+        let tooth = 10e-6;
+        let profile: Vec<(f64, f64)> = (0..=400)
+            .map(|i| -1e-3 + 2e-3 * i as f64 / 400.0)
+            .map(|x: f64| {
+                let bump = if (x / tooth).round() as i64 % 2 == 0 {
+                    2e-6
+                } else {
+                    0.0
+                };
+                (x, h(x) + bump)
+            })
+            .collect();
+        let (mean, left, right) = steepest_flank_deg(&profile, -1e-3, 1e-3, 20e-6, 200e-6);
+        for a in [mean, left, right] {
+            assert!((a - 40.0).abs() < 1.0, "{a}");
+        }
+        let (fit, _, _) = heap_angle_deg(&profile, -1e-3, 1e-3, 20e-6);
+        assert!(fit > 22.0 && fit < 38.0, "{fit}");
+        // With a window narrower than a tooth the teeth read as slopes.
+        let (narrow, _, _) = steepest_flank_deg(&profile, -1e-3, 1e-3, 20e-6, 16e-6);
+        assert!(narrow > 43.0, "{narrow}");
+    }
 
     #[test]
     fn sphere_in_box_matches_quadrants_and_whole() {

@@ -64,6 +64,7 @@ impl ScenarioKind {
             ScenarioKind::Funnel => &[
                 "angle_deg",
                 "base_angle_deg",
+                "steepest_deg",
                 "height_um",
                 "complete",
                 "particles",

@@ -55,9 +55,11 @@ pub struct CalibrateArgs {
     /// (config/repose-thesis.csv holds the thesis's).
     #[arg(long)]
     pub measured: PathBuf,
-    /// What is compared: `angle_deg` (the flanks' steepest slope, as the
-    /// thesis measured) or `base_angle_deg` (the fixed-base angle).
-    #[arg(long, default_value = "angle_deg", value_parser = ["angle_deg", "base_angle_deg"])]
+    /// What is compared: `angle_deg` (a line through each flank),
+    /// `steepest_deg` (the flanks' steepest slope, as the thesis measured
+    /// its heaps; funnel studies only) or `base_angle_deg` (the fixed-base
+    /// angle).
+    #[arg(long, default_value = "angle_deg", value_parser = ["angle_deg", "steepest_deg", "base_angle_deg"])]
     pub metric: String,
     /// Output directory (created if missing).
     #[arg(long)]
@@ -375,13 +377,14 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
             write_atomic(&out.join("metrics.json"), &json)?;
             write_atomic(&out.join("profile.csv"), &profile_csv(&r.profile))?;
             Ok(format!(
-                "angle of repose {:.1}° (flanks {}), fixed-base {:.1}°, {}, {} of {} particles on the platform, {:.1} s",
+                "angle of repose {:.1}° (flanks {}), steepest slope {:.1}°, fixed-base {:.1}°, {}, {} of {} particles on the platform, {:.1} s",
                 r.angle_deg,
                 r.flanks_deg
                     .iter()
                     .map(|a| format!("{a:.1}°"))
                     .collect::<Vec<_>>()
                     .join(", "),
+                r.steepest_deg,
                 r.base_angle_deg,
                 if r.complete {
                     "powder ran off every side"
