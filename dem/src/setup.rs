@@ -513,8 +513,8 @@ impl Settings {
     }
 
     /// The names of every setting of `kind`, as on the command line.
-    pub fn names(kind: ScenarioKind) -> &'static [&'static str] {
-        match kind {
+    pub fn names(kind: ScenarioKind) -> Vec<&'static str> {
+        let own: &[&str] = match kind {
             ScenarioKind::Recoat => &[
                 "layer-um",
                 "gap-um",
@@ -522,41 +522,17 @@ impl Settings {
                 "length-mm",
                 "plate-friction",
                 "plate-rolling",
-                "powder",
-                "surface-energy",
-                "rolling",
-                "friction",
-                "width-um",
-                "seed",
-                "threads",
             ],
-            ScenarioKind::Repose => &[
-                "platform-um",
-                "column-height-um",
-                "relax-ms",
-                "powder",
-                "surface-energy",
-                "rolling",
-                "friction",
-                "width-um",
-                "seed",
-                "threads",
-            ],
+            ScenarioKind::Repose => &["platform-um", "column-height-um", "relax-ms"],
             ScenarioKind::Funnel => &[
                 "platform-um",
                 "outlet-um",
                 "square",
                 "lift-velocity-mm-s",
                 "relax-ms",
-                "powder",
-                "surface-energy",
-                "rolling",
-                "friction",
-                "width-um",
-                "seed",
-                "threads",
             ],
-        }
+        };
+        own.iter().chain(&COMMON_NAMES).copied().collect()
     }
 
     /// The setting called `name` (command-line spelling), if the scenario
@@ -601,6 +577,18 @@ impl Settings {
         })
     }
 }
+
+/// The powder and contact settings every scenario has, as
+/// [`common_field`] names them.
+const COMMON_NAMES: [&str; 7] = [
+    "powder",
+    "surface-energy",
+    "rolling",
+    "friction",
+    "width-um",
+    "seed",
+    "threads",
+];
 
 fn common_field<'a>(c: &'a mut PowderSettings, name: &str) -> Option<Field<'a>> {
     Some(match name {

@@ -471,7 +471,11 @@ mod tests {
     #[test]
     fn a_study_names_the_same_settings_as_the_flags() {
         let cmd = Cli::command();
-        for kind in [ScenarioKind::Recoat, ScenarioKind::Repose] {
+        for kind in [
+            ScenarioKind::Recoat,
+            ScenarioKind::Repose,
+            ScenarioKind::Funnel,
+        ] {
             let sub = cmd.find_subcommand(kind.name()).unwrap();
             let mut flags: Vec<&str> = sub
                 .get_arguments()
@@ -479,7 +483,7 @@ mod tests {
                 .filter(|l| *l != "out" && *l != "help")
                 .collect();
             flags.sort_unstable();
-            let mut names = Settings::names(kind).to_vec();
+            let mut names = Settings::names(kind);
             names.sort_unstable();
             assert_eq!(flags, names, "{}", kind.name());
         }
