@@ -191,6 +191,49 @@ pub fn fixed_base_angle_deg(profile: &[(f64, f64)], base_m: f64, smooth_m: f64) 
     (2.0 * peak.max(0.0) / base_m).atan().to_degrees()
 }
 
+/// The part of a side view `edge_m` inside the platform edges, and the
+/// index of its highest point (None when nothing is inside).
+fn inside_and_peak(
+    profile: &[(f64, f64)],
+    x_min: f64,
+    x_max: f64,
+    edge_m: f64,
+) -> Option<(Vec<(f64, f64)>, usize)> {
+    let inside: Vec<(f64, f64)> = profile
+        .iter()
+        .copied()
+        .filter(|(x, _)| *x >= x_min + edge_m && *x <= x_max - edge_m)
+        .collect();
+    let peak = (0..inside.len()).max_by(|&a, &b| inside[a].1.total_cmp(&inside[b].1))?;
+    Some((inside, peak))
+}
+
+/// Angle from the horizontal of the least-squares line through `pts`,
+/// degrees (NaN for fewer than two points).
+fn line_angle_deg(pts: &[(f64, f64)]) -> f64 {
+    if pts.len() < 2 {
+        return f64::NAN;
+    }
+    let n = pts.len() as f64;
+    let mx = pts.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = pts.iter().map(|p| p.1).sum::<f64>() / n;
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
+    (sxy / sxx).abs().atan().to_degrees()
+}
+
+/// (mean, left, right) of two flanks' angles: the mean of those that are
+/// finite.
+fn both_flanks(left: f64, right: f64) -> (f64, f64, f64) {
+    let mean = match (left.is_finite(), right.is_finite()) {
+        (true, true) => 0.5 * (left + right),
+        (true, false) => left,
+        (false, true) => right,
+        (false, false) => f64::NAN,
+    };
+    (mean, left, right)
+}
+
 /// Angle of a heap from its surface profile, degrees: a least-squares
 /// line through each flank, from `edge_m` inside the platform edges up to
 /// 85 % of the peak height, averaged over both flanks. `profile` holds
@@ -203,40 +246,17 @@ pub fn heap_angle_deg(
     x_max: f64,
     edge_m: f64,
 ) -> (f64, f64, f64) {
-    let inside: Vec<(f64, f64)> = profile
-        .iter()
-        .copied()
-        .filter(|(x, _)| *x >= x_min + edge_m && *x <= x_max - edge_m)
-        .collect();
-    if inside.len() < 4 {
+    let Some((inside, ipk)) =
+        inside_and_peak(profile, x_min, x_max, edge_m).filter(|(inside, _)| inside.len() >= 4)
+    else {
         return (f64::NAN, f64::NAN, f64::NAN);
-    }
-    let (ipk, &(_, hpk)) = inside
-        .iter()
-        .enumerate()
-        .max_by(|a, b| a.1.1.total_cmp(&b.1.1))
-        .expect("non-empty");
-    let fit = |pts: &[(f64, f64)]| -> f64 {
-        let pts: Vec<&(f64, f64)> = pts.iter().filter(|(_, h)| *h <= 0.85 * hpk).collect();
-        if pts.len() < 2 {
-            return f64::NAN;
-        }
-        let n = pts.len() as f64;
-        let mx = pts.iter().map(|p| p.0).sum::<f64>() / n;
-        let my = pts.iter().map(|p| p.1).sum::<f64>() / n;
-        let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-        let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
-        (sxy / sxx).abs().atan().to_degrees()
     };
-    let left = fit(&inside[..=ipk]);
-    let right = fit(&inside[ipk..]);
-    let mean = match (left.is_finite(), right.is_finite()) {
-        (true, true) => 0.5 * (left + right),
-        (true, false) => left,
-        (false, true) => right,
-        (false, false) => f64::NAN,
+    let hpk = inside[ipk].1;
+    let fit = |pts: &[(f64, f64)]| {
+        let low: Vec<(f64, f64)> = pts.iter().copied().filter(|p| p.1 <= 0.85 * hpk).collect();
+        line_angle_deg(&low)
     };
-    (mean, left, right)
+    both_flanks(fit(&inside[..=ipk]), fit(&inside[ipk..]))
 }
 
 /// The steepest slope of each flank of a heap's side view, degrees, as
@@ -254,12 +274,7 @@ pub fn steepest_flank_deg(
     edge_m: f64,
     window_m: f64,
 ) -> (f64, f64, f64) {
-    let inside: Vec<(f64, f64)> = profile
-        .iter()
-        .copied()
-        .filter(|(x, _)| *x >= x_min + edge_m && *x <= x_max - edge_m)
-        .collect();
-    let Some(ipk) = (0..inside.len()).max_by(|&a, &b| inside[a].1.total_cmp(&inside[b].1)) else {
+    let Some((inside, ipk)) = inside_and_peak(profile, x_min, x_max, edge_m) else {
         return (f64::NAN, f64::NAN, f64::NAN);
     };
     let steepest = |pts: &[(f64, f64)]| -> f64 {
@@ -273,27 +288,14 @@ pub fn steepest_flank_deg(
             if w.len() < 4 || w[w.len() - 1].0 - w[0].0 < 0.5 * window_m {
                 continue;
             }
-            let n = w.len() as f64;
-            let mx = w.iter().map(|p| p.0).sum::<f64>() / n;
-            let my = w.iter().map(|p| p.1).sum::<f64>() / n;
-            let sxy: f64 = w.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-            let sxx: f64 = w.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
-            let a = (sxy / sxx).abs().atan().to_degrees();
+            let a = line_angle_deg(w);
             if a.is_finite() && (best.is_nan() || a > best) {
                 best = a;
             }
         }
         best
     };
-    let left = steepest(&inside[..=ipk]);
-    let right = steepest(&inside[ipk..]);
-    let mean = match (left.is_finite(), right.is_finite()) {
-        (true, true) => 0.5 * (left + right),
-        (true, false) => left,
-        (false, true) => right,
-        (false, false) => f64::NAN,
-    };
-    (mean, left, right)
+    both_flanks(steepest(&inside[..=ipk]), steepest(&inside[ipk..]))
 }
 
 #[cfg(test)]
