@@ -225,6 +225,8 @@ fn read_csv(path: &Path) -> Vec<(usize, FunnelResult)> {
                 steepest_flanks_deg: Vec::new(),
                 height_um: num(6),
                 complete: f[cols[7]] == "true",
+                settled: true,
+                relaxed_ms: f64::NAN,
                 particles: num(8) as usize,
                 particles_on_platform: num(9) as usize,
                 profile: Vec::new(),

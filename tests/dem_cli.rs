@@ -246,6 +246,13 @@ fn funnel_builds_a_heap_that_runs_off_both_edges() {
         line.contains(&format!("steepest slope {steepest:.1}°")),
         "{line}"
     );
+    // Whether the heap came to rest within --relax-ms 5, and how long it
+    // took, are reported, and the summary says which.
+    let settled = m["settled"].as_bool().unwrap();
+    let relaxed = m["relaxed_ms"].as_f64().unwrap();
+    assert!(relaxed > 0.0 && relaxed < 5.01, "{relaxed} ms");
+    assert_eq!(line.contains("at rest after"), settled, "{line}");
+    assert_eq!(line.contains("STILL MOVING after"), !settled, "{line}");
     // The silhouette spans the platform and its highest point is the
     // heap's height (the file keeps 0.01 µm).
     let text = std::fs::read_to_string(out.join("profile.csv")).unwrap();

@@ -100,7 +100,7 @@ impl Default for FunnelParams {
             funnel_adhesion: 0.0,
             lift_velocity_mm_s: 10.0,
             overflow_particles: 50,
-            relax_ms: 10.0,
+            relax_ms: 200.0,
             rest_speed_mm_s: 2.0,
             seed: 1,
         }
@@ -194,6 +194,12 @@ pub struct FunnelResult {
     /// height (false: the heap never reached the edges, for instance
     /// because the powder arched over the outlet).
     pub complete: bool,
+    /// Whether the heap came to rest (no particle faster than
+    /// `rest_speed_mm_s`) within `relax_ms` of the funnel's removal; a
+    /// heap measured while still moving is not at its angle of repose.
+    pub settled: bool,
+    /// How long it settled, ms.
+    pub relaxed_ms: f64,
     /// Particles put into the funnel.
     pub particles: usize,
     /// Particles left on the platform.
@@ -226,6 +232,10 @@ pub struct FunnelReport<'a> {
     pub height_um: f64,
     /// Whether powder ran off both edges.
     pub complete: bool,
+    /// Whether the heap came to rest before it was measured.
+    pub settled: bool,
+    /// How long it settled, ms.
+    pub relaxed_ms: f64,
     /// Particles put into the funnel.
     pub particles: usize,
     /// Particles left on the platform.
@@ -250,6 +260,8 @@ impl<'a> From<&'a FunnelResult> for FunnelReport<'a> {
             steepest_flanks_deg: &r.steepest_flanks_deg,
             height_um: r.height_um,
             complete: r.complete,
+            settled: r.settled,
+            relaxed_ms: r.relaxed_ms,
             particles: r.particles,
             particles_on_platform: r.particles_on_platform,
             steps: r.steps,
@@ -494,11 +506,14 @@ pub fn run_funnel(
         wall.velocity_m_s = [0.0; 3];
         wall.offset_m = [0.0, 0.0, 1.0];
     }
+    let relax_start = sim.time_s();
+    let mut settled = false;
     for s in 0..relax_steps {
         sim.step();
         if s % 200 == 0 {
             cull(&mut sim, drop_z, |_| {});
             if s > 0 && sim.max_speed_m_s() < rest {
+                settled = true;
                 break;
             }
             if s % 5000 == 0 {
@@ -506,6 +521,7 @@ pub fn run_funnel(
             }
         }
     }
+    let relaxed_ms = (sim.time_s() - relax_start) * 1e3;
     cull(&mut sim, drop_z, |_| {});
     report(&sim, Phase::Relax, &mut progress);
     // The side views: along y (the silhouette over x) and, on the square
@@ -572,6 +588,8 @@ pub fn run_funnel(
         steepest_flanks_deg: steepest,
         height_um: height * 1e6,
         complete,
+        settled,
+        relaxed_ms,
         particles: sim.len(),
         particles_on_platform: sim.active().iter().filter(|a| **a).count(),
         profile: view_y.iter().map(|(x, z)| (x * 1e6, z * 1e6)).collect(),

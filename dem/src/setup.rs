@@ -67,6 +67,8 @@ impl ScenarioKind {
                 "steepest_deg",
                 "height_um",
                 "complete",
+                "settled",
+                "relaxed_ms",
                 "particles",
                 "particles_on_platform",
                 "steps",
@@ -219,7 +221,7 @@ impl FunnelSettings {
         outlet_um: 1000.0,
         square: false,
         lift_velocity_mm_s: 10.0,
-        relax_ms: 10.0,
+        relax_ms: 200.0,
         common: PowderSettings::DEFAULT,
     };
 

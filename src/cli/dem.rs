@@ -164,7 +164,9 @@ pub struct FunnelArgs {
     /// Speed at which the funnel is raised, mm/s.
     #[arg(long, default_value_t = FunnelSettings::DEFAULT.lift_velocity_mm_s, allow_negative_numbers = true)]
     pub lift_velocity_mm_s: f64,
-    /// Longest settling time after the funnel is taken away, ms.
+    /// Longest settling time after the funnel is taken away, ms; it ends
+    /// earlier once nothing moves faster than 2 mm/s (a 2.5 mm heap of the
+    /// coarse powder takes about 90 ms), and `settled` says whether it did.
     #[arg(long, default_value_t = FunnelSettings::DEFAULT.relax_ms, allow_negative_numbers = true)]
     pub relax_ms: f64,
     /// Powder, contact and output flags.
@@ -377,7 +379,7 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
             write_atomic(&out.join("metrics.json"), &json)?;
             write_atomic(&out.join("profile.csv"), &profile_csv(&r.profile))?;
             Ok(format!(
-                "angle of repose {:.1}° (flanks {}), steepest slope {:.1}°, fixed-base {:.1}°, {}, {} of {} particles on the platform, {:.1} s",
+                "angle of repose {:.1}° (flanks {}), steepest slope {:.1}°, fixed-base {:.1}°, {}, {}, {} of {} particles on the platform, {:.1} s",
                 r.angle_deg,
                 r.flanks_deg
                     .iter()
@@ -390,6 +392,14 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
                     "powder ran off every side"
                 } else {
                     "INCOMPLETE: the heap never reached the platform's edges"
+                },
+                if r.settled {
+                    format!("at rest after {:.1} ms", r.relaxed_ms)
+                } else {
+                    format!(
+                        "STILL MOVING after {:.1} ms (raise --relax-ms)",
+                        r.relaxed_ms
+                    )
                 },
                 r.particles_on_platform,
                 r.particles,
