@@ -445,7 +445,7 @@ pub struct Fit {
     pub residuals: Vec<Residual>,
 }
 
-/// χ² of the measured powders against `curve_of` at scale `k`, with the
+/// χ² of the measured powders against their `curves` at scale `k`, with the
 /// residuals; `None` where a powder falls outside its curve.
 fn chi2_at(m: &[Measured], curves: &[&Curve], k: f64) -> Option<(f64, Vec<Residual>)> {
     let mut chi2 = 0.0;
@@ -630,7 +630,12 @@ pub fn calibrate(
     };
     let svg = plot(&c)?;
     let json = serde_json::to_vec_pretty(&c).expect("serializes");
-    crate::study::create_dir(out)?;
+    // An output directory that cannot be made is a write failure (exit 1),
+    // not bad input.
+    std::fs::create_dir_all(out).map_err(|source| WriteError {
+        path: out.to_path_buf(),
+        source,
+    })?;
     write_atomic(&out.join("calibration.svg"), svg.as_bytes())?;
     write_atomic(&out.join("calibration.json"), &json)?;
     let b = &c.best;

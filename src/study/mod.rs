@@ -26,7 +26,6 @@ use sha2::{Digest, Sha256};
 
 pub use collect::{PointSummary, summary};
 pub use error::{CheckError, ParseError, PointError, StudyError};
-pub(crate) use run::create_dir;
 pub use run::{Executor, Progress, SweepOptions, error_path, progress, result_path, sweep, task};
 
 /// Swept values: a list, or `{from, to, steps}` evenly spaced (`log =
