@@ -16,6 +16,7 @@ pub mod http;
 pub mod jobs;
 pub mod machine;
 pub mod metrics;
+pub mod monitor;
 pub mod plot;
 pub mod positioner;
 pub mod recoat;

@@ -105,6 +105,56 @@ impl TraceWriter {
     }
 }
 
+/// Reads a trace file back. A malformed row is an error naming its line.
+///
+/// # Errors
+/// I/O errors, a wrong header, or a row that does not parse.
+pub fn read_rows(path: &Path) -> std::io::Result<Vec<TraceRow>> {
+    let text = std::fs::read_to_string(path)?;
+    parse_rows(&text).map_err(|e| {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("{}: {e}", path.display()),
+        )
+    })
+}
+
+/// Parses the text of a trace file.
+///
+/// # Errors
+/// A wrong header, or the first row that does not parse, with its line.
+pub fn parse_rows(text: &str) -> Result<Vec<TraceRow>, String> {
+    let mut lines = text.lines();
+    if lines.next() != Some(HEADER) {
+        return Err("line 1: not a trace header".into());
+    }
+    let mut rows = Vec::new();
+    for (i, line) in lines.enumerate() {
+        if line.is_empty() {
+            continue;
+        }
+        let bad = || format!("line {}: {line:?} is not a trace row", i + 2);
+        let cells: Vec<&str> = line.split(',').collect();
+        if cells.len() != 9 {
+            return Err(bad());
+        }
+        let num = |k: usize| cells[k].parse::<f64>().map_err(|_| bad());
+        rows.push(TraceRow {
+            t_s: num(0)?,
+            x_mm: num(1)?,
+            fx_n: num(2)?,
+            fz_n: num(3)?,
+            uv: [num(4)?, num(5)?, num(6)?, num(7)?],
+            position: if cells[8].is_empty() {
+                None
+            } else {
+                Some(num(8)?)
+            },
+        });
+    }
+    Ok(rows)
+}
+
 /// Summary statistics of the forces in a trace.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, serde::Deserialize)]
 pub struct ForceSummary {

@@ -15,6 +15,7 @@ use rand_distr::{Distribution, Normal};
 
 use crate::error::SimError;
 use crate::machine::Shared;
+use crate::powder::PowderBed;
 use crate::powder_dem;
 
 /// The simulated axis.
@@ -221,16 +222,42 @@ impl BridgeInput for SimBridges {
             .map(|e| params.flexure.bridges_uv(e.fx_n, e.fz_n, e.position));
         let gap_left = layer + params.blade_reference_um - h_left;
         let gap_right = layer + params.blade_reference_um - h_right;
+        let defects = p.defects.clone();
+        // This layer's bed: its own dose (the print's, scattered) and
+        // avalanche phase.
+        let (dose_mult, avalanches) = p.variation.clone();
+        let base_dose = defects
+            .as_ref()
+            .and_then(|d| d.dose_factor)
+            .unwrap_or(params.powder.dose_factor);
+        let bed = PowderBed {
+            dose_factor: base_dose * dose_mult,
+            avalanches,
+            ..params.powder.clone()
+        };
+        let drag_scale = defects.as_ref().map_or(1.0, |d| d.drag_scale);
         let mut samples_uv = Vec::with_capacity(n);
         for i in 0..n {
             let t = t0 + i as f64 * dt;
             let (x, v) = p.motion.sample(t);
-            let load = params
-                .powder
-                .load_with(dem.as_deref(), x, v, layer, gap_left, gap_right);
+            let hop = defects.as_ref().map_or(0.0, |d| d.hop_um(t));
+            let (gl, gr) = (gap_left + hop, gap_right + hop);
+            let mut load = bed.load_with(dem.as_deref(), x, v, layer, gl, gr);
+            load.fx_n *= drag_scale;
+            load.fz_n *= drag_scale;
             let mut uv = params
                 .flexure
                 .bridges_uv(load.fx_n, load.fz_n, load.position);
+            if let Some(d) = &defects {
+                for extra in d.loads(&bed, x, v, hop, gl, gr) {
+                    let e = params
+                        .flexure
+                        .bridges_uv(extra.fx_n, extra.fz_n, extra.position);
+                    for (s, e) in uv.iter_mut().zip(e) {
+                        *s += e;
+                    }
+                }
+            }
             for (k, s) in uv.iter_mut().enumerate() {
                 *s += external.map_or(0.0, |e| e[k]);
                 *s += params.offsets_uv[k] + noise.sample(&mut self.rng);
@@ -304,7 +331,20 @@ impl Platform for SimPlatform {
         }
         // The pistons take a moment to travel.
         self.shared.clock.sleep(Duration::from_millis(200)).await;
-        self.shared.plant().layer_um = layer_um;
+        let mut p = self.shared.plant();
+        p.layer_um = layer_um;
+        // Each layer's dose and avalanches differ a little from the last.
+        let bed = &self.shared.params.powder;
+        let mut rng = StdRng::seed_from_u64(
+            self.shared.params.seed ^ p.layers_prepared.wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        );
+        let scatter = Normal::new(1.0, bed.dose_scatter).expect("validated scatter");
+        let avalanches = crate::powder::Avalanches::draw(&mut rng, bed.overflow_mm + 10.0, 1.0);
+        p.variation = (
+            scatter.sample(&mut rng).max(0.0),
+            Some(Arc::new(avalanches)),
+        );
+        p.layers_prepared += 1;
         Ok(())
     }
 

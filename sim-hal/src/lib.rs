@@ -8,6 +8,7 @@
 //! [`hal::Clock`] that may run faster than wall time.
 #![warn(missing_docs)]
 
+pub mod defects;
 pub mod flexure;
 pub mod hysteresis;
 pub mod motion;

@@ -9,6 +9,7 @@ use hal::Clock;
 use hal::piezo::PiezoVolts;
 use hal::stepper::MachineState;
 
+use crate::defects::LayerDefects;
 use crate::devices::{SimBridges, SimGauge, SimPiezo, SimPlatform, SimStepper};
 use crate::hysteresis::PreisachPlant;
 use crate::motion::Motion;
@@ -62,6 +63,12 @@ pub(crate) struct Plant {
     pub(crate) dem: Option<Arc<powder_dem::DemProfile>>,
     /// A load placed on the blade by hand (calibration weights).
     pub(crate) external: Option<ExternalLoad>,
+    /// Layers the pistons have prepared since power-up.
+    pub(crate) layers_prepared: u64,
+    /// This layer's dose multiplier and avalanches (natural scatter).
+    pub(crate) variation: (f64, Option<Arc<crate::powder::Avalanches>>),
+    /// What the current print makes go wrong in this layer.
+    pub(crate) defects: Option<Arc<LayerDefects>>,
 }
 
 /// A static load on the blade, such as a calibration weight.
@@ -158,6 +165,9 @@ impl SimMachine {
             external: None,
             last_feedhold_s: None,
             dem: None,
+            layers_prepared: 0,
+            variation: (1.0, None),
+            defects: None,
         };
         Self {
             shared: Shared {
@@ -203,6 +213,12 @@ impl SimMachine {
     /// it off with `None`; the bridges read it from their next sample on.
     pub fn place_load(&self, load: Option<ExternalLoad>) {
         self.shared.plant().external = load;
+    }
+
+    /// Sets what goes wrong in the layers from now on (a print's defects
+    /// resolved for its next layer), or clears it with `None`.
+    pub fn set_layer_defects(&self, defects: Option<LayerDefects>) {
+        self.shared.plant().defects = defects.map(Arc::new);
     }
 
     /// The true state of the plant now.

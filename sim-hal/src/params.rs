@@ -248,6 +248,18 @@ impl SimParams {
             w.dose_factor >= 0.0 && w.dose_factor <= 10.0,
             "must be in 0..=10",
         )?;
+        check(
+            "powder.compaction_n_per_um",
+            w.compaction_n_per_um,
+            w.compaction_n_per_um >= 0.0 && w.compaction_n_per_um <= 1.0,
+            "must be in 0..=1 N/µm",
+        )?;
+        check(
+            "powder.dose_scatter",
+            w.dose_scatter,
+            w.dose_scatter >= 0.0 && w.dose_scatter <= 0.3,
+            "must be in 0..=0.3",
+        )?;
         if w.model == PowderModel::Dem {
             w.dem.validate().map_err(|e| SimParamError {
                 field: "powder.dem",

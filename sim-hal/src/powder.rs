@@ -76,6 +76,61 @@ pub struct PowderBed {
     pub obstacle_length_mm: f64,
     /// How far it stands above the build surface, µm.
     pub obstacle_height_um: f64,
+    /// Compaction stiffness of the powder under the blade tip, N per µm the
+    /// tip presses down (a hopping blade's normal-force swing).
+    pub compaction_n_per_um: f64,
+    /// Layer-to-layer scatter of the dose, relative standard deviation (a
+    /// piston's stroke and the heap's packing vary from layer to layer).
+    pub dose_scatter: f64,
+    /// This layer's avalanches: a random relative fluctuation along the
+    /// travel, drawn afresh for every layer by the plant (avalanches do not
+    /// repeat from layer to layer); without one, a fixed two-tone ripple.
+    #[serde(skip)]
+    pub avalanches: Option<std::sync::Arc<Avalanches>>,
+}
+
+/// The heap's avalanches along one pass: a stationary Gaussian fluctuation
+/// of the drag with unit variance and exponential correlation over
+/// `correlation_mm` (an Ornstein–Uhlenbeck process in x), sampled on a grid
+/// and interpolated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Avalanches {
+    step_mm: f64,
+    values: Vec<f64>,
+}
+
+impl Avalanches {
+    /// Drawn from `rng` over `0 … length_mm`.
+    pub fn draw(rng: &mut impl rand::Rng, length_mm: f64, correlation_mm: f64) -> Self {
+        use rand_distr::{Distribution, StandardNormal};
+        let step_mm = 0.05;
+        let n = (length_mm / step_mm).ceil() as usize + 2;
+        let a = (-step_mm / correlation_mm.max(1e-6)).exp();
+        let b = (1.0 - a * a).sqrt();
+        let mut v: f64 = StandardNormal.sample(rng);
+        let values = (0..n)
+            .map(|_| {
+                let out = v;
+                let e: f64 = StandardNormal.sample(rng);
+                v = a * v + b * e;
+                out
+            })
+            .collect();
+        Self { step_mm, values }
+    }
+
+    /// The fluctuation at `x_mm` (0 outside the drawn range).
+    pub fn at(&self, x_mm: f64) -> f64 {
+        let u = x_mm / self.step_mm;
+        if u.is_nan() || u < 0.0 {
+            return 0.0;
+        }
+        let i = u.floor() as usize;
+        match (self.values.get(i), self.values.get(i + 1)) {
+            (Some(a), Some(b)) => a + (b - a) * (u - i as f64),
+            _ => 0.0,
+        }
+    }
 }
 
 impl Default for PowderBed {
@@ -101,6 +156,9 @@ impl Default for PowderBed {
             obstacle_x_mm: None,
             obstacle_length_mm: 5.0,
             obstacle_height_um: 150.0,
+            compaction_n_per_um: 0.005,
+            dose_scatter: 0.02,
+            avalanches: None,
         }
     }
 }
@@ -235,7 +293,13 @@ impl PowderBed {
         let rate = 1.0 + self.velocity_coeff_per_mm_s * v_mm_s;
         let ripple = 1.0
             + self.ripple
-                * (0.6 * (2.0 * PI * x_mm / 3.7).sin() + 0.4 * (2.0 * PI * x_mm / 1.3 + 1.0).sin());
+                * match &self.avalanches {
+                    Some(a) => a.at(x_mm).clamp(-3.0, 3.0),
+                    None => {
+                        0.6 * (2.0 * PI * x_mm / 3.7).sin()
+                            + 0.4 * (2.0 * PI * x_mm / 1.3 + 1.0).sin()
+                    }
+                };
         let scale = mobilised * rate * ripple;
         let mut fz = self.wall_friction_deg.to_radians().tan() * passive * scale;
         let dig = (-gap_left_um).max(0.0) + (-gap_right_um).max(0.0);
