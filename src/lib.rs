@@ -229,7 +229,7 @@ pub async fn serve_with(
         Backend::Sim => config.sim.time_scale,
         Backend::Hardware => 1.0,
     };
-    let jobs = jobs::Jobs::start(Arc::clone(&runs), device.clone(), time_scale)
+    let jobs = jobs::Jobs::start(Arc::clone(&runs), device.clone(), time_scale, sim.clone())
         .map_err(|e| ServeError::Backend(format!("job queue: {e}")))?;
     let calibration = Arc::new(jobs::calibration::CalibrationDesk::new(
         Arc::clone(&runs),

@@ -21,9 +21,40 @@ pub struct Metrics {
     pub device_faults: AtomicU64,
     /// Samples dropped for slow consumers (recorder and live).
     pub consumer_lost_samples: AtomicU64,
+    /// Print layers the layer monitor judged, by verdict, in the order of
+    /// [`crate::monitor::Verdict::SEVERITY`].
+    pub monitor_layers: [AtomicU64; 7],
+    /// Defects the layer monitor found, by class (same order).
+    pub monitor_findings: [AtomicU64; 7],
 }
 
 impl Metrics {
+    /// Counts a layer the monitor judged, or (`revised`) a verdict it
+    /// changed afterwards (a contact found to be debris).
+    pub fn count_layer(&self, report: &crate::monitor::LayerReport, revised: bool) {
+        let at = |v: crate::monitor::Verdict| {
+            crate::monitor::Verdict::SEVERITY
+                .iter()
+                .position(|s| *s == v)
+                .expect("every class is ranked")
+        };
+        if revised {
+            Self::add(
+                &self.monitor_findings[at(crate::monitor::Verdict::Debris)],
+                1,
+            );
+            return;
+        }
+        Self::add(&self.monitor_layers[at(report.verdict)], 1);
+        for c in report
+            .classes
+            .iter()
+            .filter(|c| **c != crate::monitor::Verdict::Ok)
+        {
+            Self::add(&self.monitor_findings[at(*c)], 1);
+        }
+    }
+
     /// Adds `n` to a counter.
     pub fn add(c: &AtomicU64, n: u64) {
         c.fetch_add(n, Ordering::Relaxed);
@@ -79,6 +110,30 @@ impl Metrics {
             "recoater_consumer_lost_samples_total",
             "Recorded samples dropped for slow consumers (recorder, live subscribers).",
             &self.consumer_lost_samples,
+        );
+        let labelled = |out: &mut String, name: &str, help: &str, v: &[AtomicU64; 7]| {
+            let _ = writeln!(out, "# HELP {name} {help}");
+            let _ = writeln!(out, "# TYPE {name} counter");
+            for (c, v) in crate::monitor::Verdict::SEVERITY.iter().zip(v) {
+                let _ = writeln!(
+                    out,
+                    "{name}{{class=\"{}\"}} {}",
+                    c.name(),
+                    v.load(Ordering::Relaxed)
+                );
+            }
+        };
+        labelled(
+            &mut out,
+            "recoater_monitor_layers_total",
+            "Print layers the layer monitor judged, by the layer's verdict (its most severe class).",
+            &self.monitor_layers,
+        );
+        labelled(
+            &mut out,
+            "recoater_monitor_findings_total",
+            "Classes the layer monitor found in print layers (a layer may show several).",
+            &self.monitor_findings,
         );
         let _ = writeln!(
             out,

@@ -1,10 +1,11 @@
 //! `recoater force fit|apply` as subprocesses on their file contract.
 
-use std::fmt::Write as _;
+mod common;
+
 use std::path::Path;
-use std::process::Command;
 
 use sim_hal::flexure::FlexureResponse;
+use std::process::Command;
 
 fn recoater(dir: &Path, args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_recoater"))
@@ -14,39 +15,8 @@ fn recoater(dir: &Path, args: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
-/// A calibration session like the thesis's: unloaded readings between
-/// weights, normal 1–50 g and shear 50–150 g at three positions.
 fn cal_csv(positions: &[f64]) -> String {
-    let r = FlexureResponse::default();
-    let mut s = String::from(
-        "t_s,mass_g,axis,position,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv\n",
-    );
-    let mut t = 0.0;
-    for &p in positions {
-        for (axis, masses) in [
-            ("normal", [1.0, 2.0, 5.0, 10.0, 20.0, 50.0]),
-            ("shear", [50.0, 70.0, 90.0, 110.0, 130.0, 150.0]),
-        ] {
-            for m in masses {
-                let f = m * 1e-3 * 9.80665;
-                let uv = if axis == "normal" {
-                    r.bridges_uv(0.0, -f, p)
-                } else {
-                    r.bridges_uv(f, 0.0, p)
-                };
-                t += 1.0;
-                writeln!(s, "{t},0,{axis},{p},0,0,0,0").unwrap();
-                t += 1.0;
-                writeln!(
-                    s,
-                    "{t},{m},{axis},{p},{},{},{},{}",
-                    uv[0], uv[1], uv[2], uv[3]
-                )
-                .unwrap();
-            }
-        }
-    }
-    s
+    common::weight_calibration_csv(positions)
 }
 
 #[test]

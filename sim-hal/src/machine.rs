@@ -179,6 +179,11 @@ impl SimMachine {
         }
     }
 
+    /// The parameters the machine was made with.
+    pub fn params(&self) -> &SimParams {
+        &self.shared.params
+    }
+
     /// The machine's clock.
     pub fn clock(&self) -> Clock {
         self.shared.clock

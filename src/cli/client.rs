@@ -190,6 +190,63 @@ pub fn runs(c: &Client, query: &str) -> Result<String, Failure> {
     Ok(out.trim_end().to_string())
 }
 
+/// `ctl layers PRINT_ID`: one line per layer, the monitor's verdict and
+/// what it found (tab-separated, with a header).
+///
+/// # Errors
+/// See [`Client::call`].
+pub fn layers(c: &Client, print_id: u64) -> Result<String, Failure> {
+    let page = c.get(&format!("/api/v1/prints/{print_id}/layers"))?;
+    let mut out = String::from("layer\trun\tstate\tverdict\tdrag_mN\tdrag_ratio\tfindings\n");
+    for l in page["layers"].as_array().into_iter().flatten() {
+        let m = &l["monitor"];
+        let mut findings = Vec::new();
+        if let Some(sf) = m["short_feed"].as_object() {
+            findings.push(format!(
+                "short feed at x {:.1} mm ({:.1} mm uncovered)",
+                sf["x_mm"].as_f64().unwrap_or(f64::NAN),
+                sf["uncovered_mm"].as_f64().unwrap_or(f64::NAN)
+            ));
+        }
+        for e in m["events"].as_array().into_iter().flatten() {
+            let y = e["y"]
+                .as_f64()
+                .map_or(String::new(), |y| format!(", y {y:+.2}"));
+            findings.push(format!(
+                "{} at x {:.1} mm{y}, Fz {:.1} mN",
+                e["class"].as_str().unwrap_or("?"),
+                e["x_mm"].as_f64().unwrap_or(f64::NAN),
+                e["peak_fz_n"].as_f64().unwrap_or(f64::NAN) * 1e3
+            ));
+        }
+        if let Some(h) = m["hopping"].as_object() {
+            findings.push(format!(
+                "hopping {:.1} Hz, {:.1} mN",
+                h["frequency_hz"].as_f64().unwrap_or(f64::NAN),
+                h["amplitude_n"].as_f64().unwrap_or(f64::NAN) * 1e3
+            ));
+        }
+        if m["learning"].as_bool() == Some(true) {
+            findings.push("learning the expected drag".into());
+        }
+        let num = |v: &Value, k: f64, digits: usize| {
+            v.as_f64()
+                .map_or("-".to_string(), |x| format!("{:.*}", digits, x * k))
+        };
+        out += &format!(
+            "{}\t{}\t{}\t{}\t{}\t{}\t{}\n",
+            l["layer"],
+            l["run"],
+            l["state"].as_str().unwrap_or(""),
+            l["verdict"].as_str().unwrap_or("-"),
+            num(&m["drag_n"], 1e3, 1),
+            num(&m["drag_ratio"], 1.0, 3),
+            findings.join("; ")
+        );
+    }
+    Ok(out.trim_end().to_string())
+}
+
 /// `ctl trace ID --out FILE`: downloads a trace; the file appears whole or
 /// not at all.
 ///

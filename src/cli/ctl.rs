@@ -56,6 +56,11 @@ pub enum CtlCmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// A print's layers with the layer monitor's verdicts, one per line.
+    Layers {
+        /// Print id.
+        print_id: u64,
+    },
     /// Stop everything: the safe state.
     Stop,
     /// Run the weight calibration sequence with prompts on this terminal.
@@ -142,6 +147,7 @@ fn run_inner(url: &str, token: Option<String>, c: CtlCmd) -> Result<String, (u8,
             ctl::runs(&client, &q)
         }
         CtlCmd::Trace { id, out } => ctl::trace(&client, id, &out),
+        CtlCmd::Layers { print_id } => ctl::layers(&client, print_id),
         CtlCmd::Stop => ctl::stop(&client),
         CtlCmd::Calibrate { file } => ctl::calibrate(&client, file.as_deref()),
         CtlCmd::Sequence { file } => ctl::sequence(&client, &file),

@@ -52,6 +52,10 @@ pub enum ConfigError {
     /// `sim`.
     #[error("config key `sim.{}` = {}: {}", .0.field, .0.value, .0.allowed)]
     Sim(SimParamError),
+    /// A layer-monitor setting (`[monitor]`) out of range: the key, its
+    /// value and what is allowed.
+    #[error("config key {0}")]
+    Monitor(String),
 }
 
 /// The whole configuration.
@@ -86,6 +90,8 @@ pub struct Config {
     pub daq: Option<DaqConfig>,
     /// The simulated machine (sim backend).
     pub sim: SimParams,
+    /// The layer monitor's defaults for every print.
+    pub monitor: crate::monitor::MonitorSettings,
 }
 
 /// HTTP server and data storage.

@@ -22,6 +22,9 @@ impl Config {
         self.validate_collision()?;
         self.validate_recording()?;
         self.validate_backend()?;
+        self.monitor
+            .validate()
+            .map_err(|(_, why)| ConfigError::Monitor(why))?;
         self.validate_tinyg()
     }
 

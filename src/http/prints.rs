@@ -9,6 +9,7 @@ pub(super) fn routes() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(list, create))
         .routes(routes!(get_one))
+        .routes(routes!(layers))
         .routes(routes!(continue_print))
         .routes(routes!(pause))
         .routes(routes!(resume))
@@ -32,6 +33,51 @@ pub(super) struct PrintRequest {
     blade_height_um: Option<f64>,
     /// Wait after each layer instead of a `continue` call, s.
     dwell_s: Option<f64>,
+    /// The layer monitor for this print: any of the `[monitor]` settings
+    /// (docs/monitor.md), `policy` among them, over the configured ones;
+    /// `{"enabled": false}` turns it off.
+    #[schema(value_type = Option<Object>)]
+    monitor: Option<serde_json::Value>,
+    /// Simulated machine only: the defects it makes in this print's layers
+    /// (docs/monitor.md: `dose_factor`, `parts`, `debris`, `debris_rate`,
+    /// `hopping`, `drag_drift`).
+    #[schema(value_type = Option<Object>)]
+    sim: Option<serde_json::Value>,
+}
+
+/// The configured monitor settings with a request's overrides on top (one
+/// level deep, and inside `policy`).
+fn monitor_settings(
+    base: &crate::monitor::MonitorSettings,
+    overrides: Option<serde_json::Value>,
+) -> Result<crate::monitor::MonitorSettings, ApiError> {
+    let bad = ApiError::invalid;
+    let Some(over) = overrides else {
+        return Ok(base.clone());
+    };
+    let serde_json::Value::Object(over) = over else {
+        return Err(bad(
+            "monitor",
+            "monitor: must be an object of settings".into(),
+        ));
+    };
+    let mut merged = serde_json::to_value(base).expect("settings serialise");
+    for (k, v) in over {
+        match (k.as_str(), v) {
+            ("policy", serde_json::Value::Object(p)) => {
+                for (pk, pv) in p {
+                    merged["policy"][pk] = pv;
+                }
+            }
+            (_, v) => merged[k] = v,
+        }
+    }
+    let settings: crate::monitor::MonitorSettings =
+        serde_json::from_value(merged).map_err(|e| bad("monitor", format!("monitor: {e}")))?;
+    settings
+        .validate()
+        .map_err(|(_, why)| bad("monitor", why))?;
+    Ok(settings)
 }
 
 /// Most layers in one print.
@@ -70,8 +116,28 @@ pub(super) async fn create(
     let params = recoat
         .validate(&s.config, s.max_level_um)
         .map_err(|e| bad(e.field, e.to_string()))?;
+    let monitor = monitor_settings(&s.config.monitor, req.monitor)?;
+    let sim = match (req.sim, &s.sim) {
+        (None, _) => None,
+        (Some(_), None) => {
+            return Err(bad(
+                "sim",
+                "sim: only the simulated machine makes defects; this daemon drives the hardware"
+                    .into(),
+            ));
+        }
+        (Some(v), Some(m)) => {
+            let d: sim_hal::defects::PrintDefects =
+                serde_json::from_value(v).map_err(|e| bad("sim", format!("sim: {e}")))?;
+            d.validate(&m.params().powder)
+                .map_err(|e| bad("sim", e.to_string()))?;
+            Some(d)
+        }
+    };
     s.runs.check_space()?;
-    let p = s.jobs.create_print(req.layers, params, req.dwell_s)?;
+    let p = s
+        .jobs
+        .create_print(req.layers, params, req.dwell_s, Some(monitor), sim)?;
     let location = format!("/api/v1/prints/{}", p.id);
     Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(p)).into_response())
 }
@@ -89,6 +155,21 @@ pub(super) async fn get_one(
     Path(raw): Path<String>,
 ) -> Result<Json<PrintRecord>, ApiError> {
     Ok(Json(s.jobs.print(print_id(&raw)?)?))
+}
+
+#[utoipa::path(get, path = "/api/v1/prints/{id}/layers", tag = "prints", summary = "A print's layers with the layer monitor's verdicts",
+    params(("id" = u64, Path, description = "Print id")),
+    responses((status = 200, description = "`{print_id, layers: [{layer, run, state, verdict, monitor}]}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+pub(super) async fn layers(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let id = print_id(&raw)?;
+    let jobs = s.jobs.clone();
+    let layers = tokio::task::spawn_blocking(move || jobs.print_layers(id))
+        .await
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("layers: {e}")))??;
+    Ok(Json(json!({ "print_id": id, "layers": layers })))
 }
 
 #[utoipa::path(get, path = "/api/v1/prints", tag = "prints", summary = "The newest 100 prints",

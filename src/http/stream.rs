@@ -12,7 +12,7 @@ pub(super) fn routes() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(upgrade))
 }
 
-#[utoipa::path(get, path = "/api/v1/stream", tag = "runs", summary = "Live stream (WebSocket): status changes, samples, sequence progress",
+#[utoipa::path(get, path = "/api/v1/stream", tag = "runs", summary = "Live stream (WebSocket): status changes, samples, sequence progress, judged print layers",
     responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 pub(super) async fn upgrade(State(s): State<AppState>, ws: WebSocketUpgrade) -> Response {
     let Ok(permit) = STREAMS.try_acquire() else {
@@ -75,6 +75,7 @@ async fn serve(mut socket: WebSocket, s: AppState) {
     let mut samples = s.device.subscribe();
     let mut sequences = s.jobs.watch_sequences();
     sequences.mark_unchanged();
+    let mut layers = s.jobs.subscribe_layers();
     let mut send_status = true;
     loop {
         if send_status {
@@ -100,6 +101,25 @@ async fn serve(mut socket: WebSocket, s: AppState) {
                 let p = sequences.borrow_and_update().clone();
                 let msg = json!({ "type": "sequence", "sequence": p }).to_string();
                 if socket.send(Message::Text(msg.into())).await.is_err() {
+                    return;
+                }
+            }
+            layer = layers.recv() => {
+                use tokio::sync::broadcast::error::RecvError;
+                let msg = match layer {
+                    Ok(m) => json!({
+                        "type": "layer",
+                        "print_id": m.print_id,
+                        "run": m.run,
+                        "revised": m.revised,
+                        "report": m.report,
+                    }),
+                    // A client too slow for the layers is told how many it
+                    // missed (they are in GET /api/v1/prints/{id}/layers).
+                    Err(RecvError::Lagged(n)) => json!({ "type": "layers_missed", "missed": n }),
+                    Err(RecvError::Closed) => return,
+                };
+                if socket.send(Message::Text(msg.to_string().into())).await.is_err() {
                     return;
                 }
             }

@@ -93,6 +93,27 @@ pub struct Jobs {
     device: DeviceHandle,
     time_scale: f64,
     progress: Arc<watch::Sender<Option<Progress>>>,
+    /// The simulated machine, which makes a print's defects.
+    sim: Option<sim_hal::SimMachine>,
+    /// The layer monitor of each active print.
+    monitors: Arc<Mutex<std::collections::HashMap<u64, crate::monitor::PrintMonitor>>>,
+    /// Every layer the monitor judged, for the live stream.
+    layers: tokio::sync::broadcast::Sender<Arc<LayerMessage>>,
+}
+
+/// A print layer the monitor judged (or judged again), as the live stream
+/// sends it.
+#[derive(Debug, Clone, Serialize)]
+pub struct LayerMessage {
+    /// The print.
+    pub print_id: u64,
+    /// The layer's run.
+    pub run: u64,
+    /// What the monitor found.
+    pub report: crate::monitor::LayerReport,
+    /// A later layer changed this layer's verdict (a contact that did not
+    /// come back is debris).
+    pub revised: bool,
 }
 
 fn store_err(e: crate::runs::StoreError) -> JobError {
@@ -109,6 +130,7 @@ impl Jobs {
         runs: Arc<RunStore>,
         device: DeviceHandle,
         time_scale: f64,
+        sim: Option<sim_hal::SimMachine>,
     ) -> Result<Self, JobError> {
         let jobs = Self {
             inner: Arc::default(),
@@ -117,6 +139,9 @@ impl Jobs {
             device,
             time_scale,
             progress: Arc::new(watch::channel(None).0),
+            sim,
+            monitors: Arc::default(),
+            layers: tokio::sync::broadcast::channel(64).0,
         };
         let stale: Vec<PrintRecord> = jobs.runs.prints(None, usize::MAX >> 1).map_err(store_err)?;
         for mut p in stale.into_iter().filter(|p| !p.state.is_final()) {
@@ -127,6 +152,11 @@ impl Jobs {
         }
         tokio::spawn(jobs.clone().runner());
         Ok(jobs)
+    }
+
+    /// Layers the monitor judges from now on.
+    pub fn subscribe_layers(&self) -> tokio::sync::broadcast::Receiver<Arc<LayerMessage>> {
+        self.layers.subscribe()
     }
 
     fn lock(&self) -> MutexGuard<'_, Inner> {

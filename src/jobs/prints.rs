@@ -2,6 +2,8 @@
 //! with continue, dwell, pause, resume and cancel.
 
 use super::*;
+use crate::monitor::{Action, LayerFeatures, LayerReport, MonitorSettings, PrintMonitor, Verdict};
+use sim_hal::defects::PrintDefects;
 
 /// Where a print stands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -23,6 +25,8 @@ pub enum PrintState {
     Failed,
     /// The daemon stopped while the print was active.
     Interrupted,
+    /// The layer monitor stopped it (a class whose policy is `stop`).
+    Stopped,
 }
 
 impl PrintState {
@@ -34,6 +38,7 @@ impl PrintState {
                 | PrintState::Cancelled
                 | PrintState::Failed
                 | PrintState::Interrupted
+                | PrintState::Stopped
         )
     }
 
@@ -43,6 +48,37 @@ impl PrintState {
             .and_then(|v| v.as_str().map(str::to_string))
             .expect("states serialise as strings")
     }
+}
+
+/// A finding of the layer monitor that called for more than recording.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Alert {
+    /// The layer.
+    pub layer: u32,
+    /// The layer's verdict.
+    pub verdict: Verdict,
+    /// What the print did.
+    pub action: Action,
+    /// The monitor's account of the layer.
+    pub message: String,
+}
+
+/// Most alerts kept on a print record.
+const MAX_ALERTS: usize = 100;
+
+/// One layer of a print as `GET /api/v1/prints/{id}/layers` lists it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PrintLayer {
+    /// The layer, from 0.
+    pub layer: u32,
+    /// Its run.
+    pub run: u64,
+    /// The run's state.
+    pub state: RunState,
+    /// The monitor's verdict (absent: not judged).
+    pub verdict: Option<Verdict>,
+    /// What the monitor found.
+    pub monitor: Option<LayerReport>,
 }
 
 /// A print as stored and returned by the API.
@@ -73,6 +109,17 @@ pub struct PrintRecord {
     pub waiting_since: Option<String>,
     /// Why it ended, if not completed.
     pub message: Option<String>,
+    /// The layer monitor's settings for this print (absent: not
+    /// monitored).
+    #[serde(default)]
+    pub monitor: Option<MonitorSettings>,
+    /// What the simulated machine makes go wrong (simulated machine only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sim: Option<PrintDefects>,
+    /// The layer monitor's findings that called for more than recording,
+    /// with what the print did (the newest 100).
+    #[serde(default)]
+    pub alerts: Vec<Alert>,
     /// The state a pause interrupted (`queued` or `waiting`).
     #[serde(default)]
     pub(super) paused_from: Option<PrintState>,
@@ -103,6 +150,28 @@ impl Jobs {
         self.runs.prints(None, limit).map_err(store_err)
     }
 
+    /// A print's layers with what the monitor found in each.
+    ///
+    /// # Errors
+    /// [`JobError::NotFound`], or a store error.
+    pub fn print_layers(&self, id: u64) -> Result<Vec<PrintLayer>, JobError> {
+        let p = self.print(id)?;
+        let mut out = Vec::with_capacity(p.runs.len());
+        for (i, run) in p.runs.iter().enumerate() {
+            let Some(r) = self.runs.lookup(*run).map_err(store_err)? else {
+                continue;
+            };
+            out.push(PrintLayer {
+                layer: r.layer.unwrap_or(i as u32),
+                run: *run,
+                state: r.state,
+                verdict: r.monitor.as_ref().map(|m| m.verdict),
+                monitor: r.monitor,
+            });
+        }
+        Ok(out)
+    }
+
     /// Queues a print of `layers` layers.
     ///
     /// # Errors
@@ -112,6 +181,8 @@ impl Jobs {
         layers: u32,
         params: RecoatParams,
         dwell_s: Option<f64>,
+        monitor: Option<MonitorSettings>,
+        sim: Option<PrintDefects>,
     ) -> Result<PrintRecord, JobError> {
         let mut inner = self.lock();
         let id = self.runs.next_print_id().map_err(store_err)?;
@@ -128,6 +199,9 @@ impl Jobs {
             pause_requested: false,
             waiting_since: None,
             message: None,
+            monitor,
+            sim,
+            alerts: Vec::new(),
             paused_from: None,
             cancel_requested: false,
             continue_requested: false,
@@ -209,6 +283,8 @@ impl Jobs {
                 return Err("resume needs it paused".into());
             }
             p.state = p.paused_from.take().unwrap_or(PrintState::Waiting);
+            // The reason for the pause is answered.
+            p.message = None;
             if p.state == PrintState::Waiting {
                 p.waiting_since = Some(now_rfc3339());
             }
@@ -274,7 +350,15 @@ impl Jobs {
                     continue;
                 }
                 PrintState::Recoating => false,
-                _ => return,
+                _ => {
+                    self.monitors_lock().remove(&id);
+                    if p.state == PrintState::Stopped {
+                        // The machine is at rest after the layer; make sure
+                        // it is in its safe state.
+                        let _ = self.device.stop().await;
+                    }
+                    return;
+                }
             };
             if start {
                 self.run_layer(id).await;
@@ -309,9 +393,55 @@ impl Jobs {
             p.runs.push(run);
             Ok(())
         });
+        if let (Some(m), Some(d)) = (&self.sim, &p.sim) {
+            m.set_layer_defects(Some(d.at_layer(layer, &m.params().powder)));
+        }
         let rec = self.run_one(run, p.params).await;
+        if let Some(m) = &self.sim {
+            m.set_layer_defects(None);
+        }
+        let completed = rec.as_ref().is_some_and(|r| r.state == RunState::Completed);
+        let judged = match (&p.monitor, completed) {
+            (Some(s), true) if s.enabled => self.judge(&p, s, layer, run).await,
+            _ => None,
+        };
         let _ = self.change(id, |p| {
             let ended = rec.as_ref().map(|r| r.state);
+            let action = judged.as_ref().map(|(a, _)| *a).unwrap_or(Action::Record);
+            if let Some((a, report)) = judged.as_ref().filter(|(a, _)| *a != Action::Record) {
+                p.alerts.push(Alert {
+                    layer,
+                    verdict: report.verdict,
+                    action: *a,
+                    message: report.describe(),
+                });
+                if p.alerts.len() > MAX_ALERTS {
+                    p.alerts.remove(0);
+                }
+            }
+            if ended == Some(RunState::Completed) && !p.cancel_requested {
+                if let Some((_, report)) = judged.as_ref() {
+                    match action {
+                        Action::Stop => {
+                            p.next_layer += 1;
+                            p.state = PrintState::Stopped;
+                            p.message = Some(format!(
+                                "stopped by the layer monitor: {}",
+                                report.describe()
+                            ));
+                            return Ok(());
+                        }
+                        Action::Pause if p.next_layer + 1 < p.layers => {
+                            p.pause_requested = true;
+                            p.message = Some(format!(
+                                "paused by the layer monitor: {}",
+                                report.describe()
+                            ));
+                        }
+                        _ => {}
+                    }
+                }
+            }
             if p.cancel_requested {
                 p.state = PrintState::Cancelled;
                 if p.message.is_none() {
@@ -350,5 +480,98 @@ impl Jobs {
             }
             Ok(())
         });
+    }
+
+    fn monitors_lock(
+        &self,
+    ) -> std::sync::MutexGuard<'_, std::collections::HashMap<u64, PrintMonitor>> {
+        self.monitors.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Reads layer `layer`'s trace and judges it with the print's monitor
+    /// (made on its first layer); stores the report with the layer's run,
+    /// and a revised earlier layer's with that one; counts and streams
+    /// both. Returns the strongest action the layer's classes call for.
+    /// A trace that cannot be read is logged and judged as nothing.
+    async fn judge(
+        &self,
+        p: &PrintRecord,
+        settings: &MonitorSettings,
+        layer: u32,
+        run: u64,
+    ) -> Option<(Action, LayerReport)> {
+        let mut monitor = self
+            .monitors_lock()
+            .remove(&p.id)
+            .unwrap_or_else(|| PrintMonitor::new(Arc::new(settings.clone())));
+        let path = self.runs.trace_path(run);
+        let joined = tokio::task::spawn_blocking(move || {
+            let judged = crate::trace::read_rows(&path).map(|rows| {
+                let f = LayerFeatures::from_rows(&rows, monitor.settings());
+                monitor.analyse(layer, f)
+            });
+            (monitor, judged)
+        })
+        .await;
+        let Ok((monitor, judged)) = joined else {
+            tracing::error!(print = p.id, run, "layer monitor: the analysis panicked");
+            return None;
+        };
+        self.monitors_lock().insert(p.id, monitor);
+        let (report, revised) = match judged {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::warn!(print = p.id, run, "layer monitor: {e}");
+                return None;
+            }
+        };
+        self.publish(p.id, run, &report, false);
+        if let Some(rev) = revised {
+            if let Some(&prev) = p.runs.get(rev.layer as usize) {
+                self.publish(p.id, prev, &rev, true);
+                if settings.policy.action(Verdict::Debris) >= Action::Warn {
+                    tracing::warn!(
+                        print = p.id,
+                        run = prev,
+                        "layer monitor: {}",
+                        rev.describe()
+                    );
+                }
+            }
+        }
+        let action = report
+            .classes
+            .iter()
+            .map(|c| settings.policy.action(*c))
+            .max()
+            .unwrap_or(Action::Record);
+        if action >= Action::Warn {
+            tracing::warn!(
+                print = p.id,
+                run,
+                ?action,
+                "layer monitor: {}",
+                report.describe()
+            );
+        }
+        Some((action, report))
+    }
+
+    /// Stores a layer's report with its run, counts it and streams it.
+    fn publish(&self, print_id: u64, run: u64, report: &LayerReport, revised: bool) {
+        if let Err(e) = self.runs.update(run, |r| r.monitor = Some(report.clone())) {
+            tracing::warn!(
+                print = print_id,
+                run,
+                "layer monitor: the report was not stored: {e}"
+            );
+        }
+        self.device.metrics().count_layer(report, revised);
+        let _ = self.layers.send(Arc::new(LayerMessage {
+            print_id,
+            run,
+            report: report.clone(),
+            revised,
+        }));
     }
 }

@@ -155,6 +155,9 @@ struct Baseline {
     beta: f64,
     /// Noise of the normal force's excess per bin (after `beta`), N.
     sd_fz: Vec<f64>,
+    /// Noise of the normal force per bin before `beta`, median over the
+    /// platform, N: how much a contact's peak can move by itself.
+    sd_peak: f64,
     /// Standard deviation of the stretch sums of `z` per width in WIDTHS.
     sd_width: [f64; WIDTHS.len()],
     /// Scatter of the learnt layers' drag ratio.
@@ -252,30 +255,66 @@ impl PrintMonitor {
             }
         };
         let (e_mean, e_sd) = f.empty_fx;
-        // From the end backwards: the stretch from bin i to the end counts
-        // as empty when its mean drag is below `empty_fraction` of what was
-        // expected there, and significantly below the expected (five
-        // standard errors of the stretch's mean).
-        let (mut sum_f, mut sum_e, mut rows) = (0.0, 0.0, 0.0);
+        // From the end backwards, windows of `short_feed_min_mm` (at least
+        // 4 bins): the blade runs empty where a window's mean drag is below
+        // `empty_fraction` of the expected drag there (plus three standard
+        // errors of its mean), and the whole stretch to the end is
+        // significantly below the expected (five standard errors).
+        let w = ((s.short_feed_min_mm / s.bin_mm).ceil() as usize).clamp(4, n);
+        let window = |i: usize| {
+            let (mut sum_f, mut sum_e, mut rows) = (0.0, 0.0, 0.0);
+            // Near the end the window is the last full one.
+            let i = i.min(n - w);
+            let bins = i..i + w;
+            for ((fx, e), d) in f.fx[bins.clone()]
+                .iter()
+                .zip(&expected[bins.clone()])
+                .zip(&f.dwell_s[bins])
+            {
+                let r = d / f.dt_s;
+                if fx.is_finite() && r > 0.0 {
+                    sum_f += fx * r;
+                    sum_e += e * r;
+                    rows += r;
+                }
+            }
+            (sum_f, sum_e, rows)
+        };
+        let (mut tot_f, mut tot_e, mut tot_rows) = (0.0, 0.0, 0.0);
         let mut start = n;
         for i in (0..n).rev() {
-            let dwell_rows = f.dwell_s[i] / f.dt_s;
-            if f.fx[i].is_finite() && dwell_rows > 0.0 {
-                sum_f += f.fx[i] * dwell_rows;
-                sum_e += expected[i] * dwell_rows;
-                rows += dwell_rows;
-            }
-            if rows < 1.0 {
+            let (wf, we, wr) = window(i);
+            if wr < 1.0 {
                 start = i;
                 continue;
             }
-            let got = sum_f / rows - e_mean;
-            let want = (sum_e / rows - e_mean).max(0.0);
-            let se = e_sd / rows.sqrt();
-            if got <= s.empty_fraction * want + 2.0 * se && want - got > 5.0 * se {
-                start = i;
-            } else if (n - i) as f64 * s.bin_mm > s.short_feed_min_mm {
+            let got = wf / wr - e_mean;
+            let want = (we / wr - e_mean).max(0.0);
+            if got > s.empty_fraction * want + 3.0 * e_sd / wr.sqrt() {
                 break;
+            }
+            let r = f.dwell_s[i] / f.dt_s;
+            if f.fx[i].is_finite() {
+                tot_f += f.fx[i] * r;
+                tot_e += expected[i] * r;
+                tot_rows += r;
+            }
+            start = i;
+        }
+        if start < n && tot_rows > 0.0 {
+            let got = tot_f / tot_rows - e_mean;
+            let want = tot_e / tot_rows - e_mean;
+            if want - got <= 5.0 * e_sd / tot_rows.sqrt() {
+                return None;
+            }
+            // The heap thins out before it is gone: the run-out is where
+            // the drag has reached the empty blade's level, within the
+            // noise of a window.
+            for i in start..n {
+                let (wf, _, wr) = window(i);
+                if wr >= 1.0 && wf / wr - e_mean <= 3.0 * e_sd / wr.sqrt() {
+                    return Some(i.max(start));
+                }
             }
         }
         (start < n).then_some(start)
@@ -299,11 +338,11 @@ impl PrintMonitor {
         let moment: Vec<f64> = (0..n).map(|i| med(&|l| &l.moment, i)).collect();
         // Each layer against the mean of the others, after its own drag
         // ratio: the noise a new layer shows against the baseline.
+        let inflate = ((k as f64 - 1.0) / k as f64).sqrt();
         let scales: Vec<f64> = layers
             .iter()
             .map(|l| scale_of(l, &fx, n).unwrap_or(1.0))
             .collect();
-        let inflate = ((k as f64 - 1.0) / k as f64).sqrt();
         let loo = |get: &dyn Fn(&LayerFeatures) -> &Vec<f64>| -> Vec<Vec<f64>> {
             (0..k)
                 .map(|j| {
@@ -339,6 +378,10 @@ impl PrintMonitor {
             (sxz / sxx).clamp(0.0, 0.7)
         } else {
             0.0
+        };
+        let sd_peak = {
+            let all: Vec<f64> = res_z.iter().flatten().copied().collect();
+            robust_sd(&all)
         };
         let resid: Vec<Vec<f64>> = res_z
             .iter()
@@ -409,6 +452,7 @@ impl PrintMonitor {
             moment,
             beta,
             sd_fz,
+            sd_peak,
             sd_width,
             sd_scale,
         });
@@ -467,6 +511,8 @@ impl PrintMonitor {
         };
         let scale = scale_of(&f, &base.fx, covered_end).unwrap_or(1.0);
         report.drag_ratio = Some(scale);
+        // Both forces against the learnt ones, scaled by the layer's drag
+        // ratio.
         let rz: Vec<f64> = (0..n)
             .map(|i| {
                 if i < covered_end {
@@ -476,15 +522,27 @@ impl PrintMonitor {
                 }
             })
             .collect();
-        let rx: Vec<f64> = (0..n).map(|i| f.fx[i] - scale * base.fx[i]).collect();
-        let rm: Vec<f64> = (0..n)
-            .map(|i| f.moment[i] - scale * base.moment[i])
+        let rx: Vec<f64> = (0..n)
+            .map(|i| {
+                if i < covered_end {
+                    f.fx[i] - scale * base.fx[i]
+                } else {
+                    f64::NAN
+                }
+            })
             .collect();
-        for (out, r) in report.residual_mn.iter_mut().zip(&rz) {
-            if r.is_finite() {
-                *out = Some((r * 1e3) as f32);
-            }
-        }
+        // The drag's own moment where the learnt layers could not place it
+        // is taken as central.
+        let rm: Vec<f64> = (0..n)
+            .map(|i| {
+                let b = if base.moment[i].is_finite() {
+                    base.moment[i]
+                } else {
+                    0.0
+                };
+                f.moment[i] - scale * b
+            })
+            .collect();
         // A new layer differs from the median of k learnt ones by its own
         // noise and the median's (variance π/2k of one layer's); the
         // avalanches' part of the noise grows with the drag.
@@ -496,23 +554,45 @@ impl PrintMonitor {
             Some(h) => self.without_line(&f, &base, scale, covered_end, h),
             None => rz,
         };
-        let z: Vec<f64> = (0..n)
+        // What the drag's own fluctuations do not explain, less its median
+        // over the platform: an offset common to the whole layer (the load
+        // position, and with it the calibration's reading, drifts with the
+        // blade's creep) is not a contact.
+        let u: Vec<f64> = (0..n)
             .map(|i| {
                 let dx = if rx[i].is_finite() { rx[i] } else { 0.0 };
-                (rz[i] - base.beta * dx) / (base.sd_fz[i] * inflate)
+                rz[i] - base.beta * dx
             })
             .collect();
+        let offset = {
+            let mut v: Vec<f64> = u.iter().copied().filter(|x| x.is_finite()).collect();
+            let m = median(&mut v);
+            if m.is_finite() { m } else { 0.0 }
+        };
+        let rz: Vec<f64> = rz.iter().map(|r| r - offset).collect();
+        for (out, r) in report.residual_mn.iter_mut().zip(&rz) {
+            if r.is_finite() {
+                *out = Some((r * 1e5).round() / 100.0);
+            }
+        }
+        let z: Vec<f64> = (0..n)
+            .map(|i| (u[i] - offset) / (base.sd_fz[i] * inflate))
+            .collect();
+        // A layer noisier all along than the learnt ones (what is left of a
+        // hopping line, vibration) is judged against its own noise.
+        let own = robust_sd(&z);
+        let z: Vec<f64> = if own > 1.0 {
+            z.iter().map(|v| v / own).collect()
+        } else {
+            z
+        };
         report.events = self.events(&f, &z, &rz, &rx, &rm, &base);
         let drift = short_feed.is_none()
             && (scale - 1.0).abs() > s.drift_fraction
             && (scale - 1.0).abs() > s.drift_sigma * base.sd_scale;
         // A peak must rise by more than the noise could move it to count
         // as growing.
-        let noise = {
-            let mut v = base.sd_fz.clone();
-            median(&mut v)
-        };
-        let revised = self.track(layer, &mut report.events, 3.0 * noise);
+        let revised = self.track(layer, &mut report.events, 3.0 * base.sd_peak * inflate);
         report.classify(drift);
         report.cost_ms = started.elapsed().as_secs_f64() * 1e3;
         self.last = Some(report.clone());
@@ -563,12 +643,15 @@ impl PrintMonitor {
             let total: f64 = pos.iter().map(|&b| rz[b]).sum();
             let centre =
                 pos.iter().map(|&b| rz[b] * (b as f64 + 0.5)).sum::<f64>() / total.max(1e-30);
-            let moment: f64 = pos.iter().map(|&b| rm[b]).filter(|m| m.is_finite()).sum();
-            let placed = pos.iter().all(|&b| rm[b].is_finite());
+            let placed_bins: Vec<usize> =
+                pos.iter().copied().filter(|&b| rm[b].is_finite()).collect();
+            let moment: f64 = placed_bins.iter().map(|&b| rm[b]).sum();
+            let placed_force: f64 = placed_bins.iter().map(|&b| rz[b]).sum();
+            let placed = placed_force >= 0.5 * total;
             out.push(Event {
                 class: Verdict::Contact,
                 x_mm: s.build_start_mm + centre * s.bin_mm,
-                y: placed.then(|| (moment / total.max(1e-30)).clamp(-1.0, 1.0)),
+                y: placed.then(|| (moment / placed_force.max(1e-30)).clamp(-1.0, 1.0)),
                 length_mm: w as f64 * s.bin_mm,
                 peak_fx_n: bins
                     .clone()

@@ -92,7 +92,9 @@ impl Verdict {
 }
 
 /// What the print does when the monitor finds a class.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize, utoipa::ToSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Action {
     /// Stored with the layer, nothing more.
@@ -217,7 +219,7 @@ impl Default for MonitorSettings {
             learn_layers: 5,
             event_sigma: 7.0,
             event_min_n: 0.0005,
-            short_feed_min_mm: 2.0,
+            short_feed_min_mm: 4.0,
             empty_fraction: 0.2,
             same_place_mm: 2.0,
             same_place_blade: 0.15,
@@ -348,9 +350,10 @@ pub struct LayerReport {
     pub hopping: Option<Hop>,
     /// The bins' start along the travel, mm, and width, mm.
     pub bins: [f64; 2],
-    /// The normal force's excess over the learnt drag per bin, mN (null
-    /// where nothing was measured), for the dashboard's layer image.
-    pub residual_mn: Vec<Option<f32>>,
+    /// The normal force's excess over the learnt drag per bin, mN to
+    /// 0.01 (null where nothing was measured), for the dashboard's layer
+    /// image.
+    pub residual_mn: Vec<Option<f64>>,
     /// Wall time the analysis took, ms.
     pub cost_ms: f64,
 }

@@ -43,6 +43,7 @@ impl RunStore {
                 positioner_model_id: None,
                 recording: None,
                 result: None,
+                monitor: None,
                 trace_file: format!("runs/{id}/trace.csv"),
                 message: None,
             };

@@ -106,6 +106,9 @@ pub struct RunRecord {
     /// What a non-recoat run produced (a calibration, a sweep file …).
     #[serde(default)]
     pub result: Option<serde_json::Value>,
+    /// What the layer monitor found in this print layer's trace.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub monitor: Option<crate::monitor::LayerReport>,
     /// The trace file, relative to the data directory.
     pub trace_file: String,
     /// Why the run ended if not `completed`.
