@@ -186,9 +186,33 @@ fn the_dashboard_works_in_a_real_browser() {
     let st: Value = authed(&d, "/api/v1/status").json().unwrap();
     assert_eq!(st["piezo"]["left_v"], 0.0);
     assert_eq!(st["piezo"]["right_v"], 0.0);
+    // The prints tab: the monitored print's layers, the plate map's
+    // growing contact opening its layer's trace around 192 mm, the
+    // residual image's last row opening layer 11.
+    let layers: Value = authed(&d, &format!("/api/v1/prints/{}/layers", seen["printId"]))
+        .json()
+        .unwrap();
+    let verdicts: Vec<Value> = layers["layers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["verdict"].clone())
+        .collect();
+    assert_eq!(seen["printLayers"], serde_json::json!(verdicts), "{seen}");
+    let title = seen["layerTrace"].as_str().unwrap();
+    assert!(title.contains("at x 19"), "{title}");
+    assert!(
+        seen["imageTrace"]
+            .as_str()
+            .unwrap()
+            .starts_with("Layer 11 "),
+        "{seen}"
+    );
+    assert_eq!(seen["liveTicks"]["unit"], "mN", "{seen}");
     for panel in [
         "operate",
         "history",
+        "prints",
         "calibration",
         "positioner",
         "discrepancy",

@@ -143,8 +143,33 @@ function el(tag, attrs = {}, ...children) {
 // ---------------------------------------------------------------- charts
 
 /**
+ * Round tick values covering [lo, hi]: steps of 1, 2 or 5 × 10^k, about
+ * `n` of them.
+ */
+function niceTicks(lo, hi, n = 5) {
+  const raw = (hi - lo) / Math.max(1, n);
+  const mag = Math.pow(10, Math.floor(Math.log10(raw)));
+  // The round step that gives closest to n intervals.
+  const step = [0.5, 1, 2, 5, 10]
+    .map((f) => f * mag)
+    .reduce((best, s) => (Math.abs((hi - lo) / s - n) < Math.abs((hi - lo) / best - n) ? s : best));
+  const out = [];
+  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) out.push(Math.abs(v) < step * 1e-9 ? 0 : v);
+  return { values: out, step };
+}
+
+/** A tick label: as many decimals as the step needs, no more. */
+function tickLabel(v, step) {
+  const d = Math.max(0, -Math.floor(Math.log10(step) + 1e-9));
+  return v.toFixed(d);
+}
+
+/**
  * Draws line series on a canvas. `series`: [{points: [[x, y]], color, right}],
  * `right` series on their own axis (given by `opts.right` as [min, max]).
+ * With `opts.force`, the left axis is a force in N, labelled in mN when
+ * every value is below 1 N. Tick labels are round (1, 2 or 5 × 10^k) and
+ * kept on the canvas as `data-xticks` / `data-yticks`.
  */
 function drawChart(canvas, series, opts = {}) {
   const ctx = canvas.getContext("2d");
@@ -170,22 +195,37 @@ function drawChart(canvas, series, opts = {}) {
   y1 += m;
   const px = (x) => pad.l + ((x - x0) / (x1 - x0)) * (W - pad.l - pad.r);
   const py = (y, lo = y0, hi = y1) => H - pad.b - ((y - lo) / (hi - lo)) * (H - pad.t - pad.b);
-  // Grid and ticks.
+  // Grid and round ticks; small forces in mN.
   ctx.strokeStyle = "#e3e6ea";
   ctx.fillStyle = "#5c6773";
   ctx.lineWidth = 1;
-  for (let k = 0; k <= 4; k++) {
-    const y = y0 + ((y1 - y0) * k) / 4;
+  const milli = opts.force && Math.max(Math.abs(y0), Math.abs(y1)) < 1;
+  const k = milli ? 1000 : 1;
+  const yt = niceTicks(y0 * k, y1 * k, 4);
+  const ylabels = [];
+  for (const v of yt.values) {
+    const y = v / k;
     ctx.beginPath();
     ctx.moveTo(pad.l, py(y));
     ctx.lineTo(W - pad.r, py(y));
     ctx.stroke();
     ctx.textAlign = "right";
-    ctx.fillText(y.toPrecision(3), pad.l - 6, py(y) + 4);
-    const x = x0 + ((x1 - x0) * k) / 4;
-    ctx.textAlign = "center";
-    ctx.fillText(x.toPrecision(3), px(x), H - pad.b + 16);
+    const label = tickLabel(v, yt.step);
+    ylabels.push(label);
+    ctx.fillText(label, pad.l - 6, py(y) + 4);
   }
+  const xt = niceTicks(x0, x1, 5);
+  const xlabels = [];
+  ctx.textAlign = "center";
+  for (const x of xt.values) {
+    const label = tickLabel(x, xt.step);
+    xlabels.push(label);
+    ctx.fillText(label, px(x), H - pad.b + 16);
+  }
+  canvas.dataset.yticks = ylabels.join(" ");
+  canvas.dataset.xticks = xlabels.join(" ");
+  canvas.dataset.yunit = opts.force ? (milli ? "mN" : "N") : "";
+  if (opts.force) opts = { ...opts, ylabel: milli ? "force, mN" : "force, N" };
   if (opts.right) {
     const [r0, r1] = opts.right;
     ctx.textAlign = "left";
@@ -231,7 +271,7 @@ const css = (name) => getComputedStyle(document.documentElement).getPropertyValu
 function showTab(name) {
   for (const b of $$(".tabs button")) b.setAttribute("aria-selected", String(b.dataset.tab === name));
   for (const s of $$(".tab")) s.hidden = s.dataset.panel !== name;
-  const load = { history: loadHistory, calibration: loadCalibration, positioner: loadPositioner, discrepancy: loadDiscrepancyRuns };
+  const load = { history: loadHistory, prints: loadPrints, calibration: loadCalibration, positioner: loadPositioner, discrepancy: loadDiscrepancyRuns };
   if (load[name]) load[name]().catch(showError);
 }
 
@@ -312,7 +352,7 @@ const live = {
         { points: pts(2), color: css("--fz") },
         { points: pts(3), color: css("--pos"), right: true, width: 1 },
       ],
-      { x: [Math.max(0, tEnd - LIVE_WINDOW_S), Math.max(tEnd, LIVE_WINDOW_S)], right: [-1, 1], xlabel: "time in the pass, s", ylabel: "force, N" },
+      { x: [Math.max(0, tEnd - LIVE_WINDOW_S), Math.max(tEnd, LIVE_WINDOW_S)], right: [-1, 1], xlabel: "time in the pass, s", force: true },
     );
   },
 };
@@ -337,6 +377,12 @@ function connectStream() {
     if (msg.type === "status") renderStatus(msg.status);
     else if (msg.type === "samples") live.add(msg);
     else if (msg.type === "sequence" && !$("#tab-calibration").hidden) loadCalibration().catch(() => {});
+    else if (msg.type === "layer" && !$("#tab-prints").hidden) {
+      if (prints.id === null || msg.print_id === prints.id) {
+        prints.id = msg.print_id;
+        refreshPrint();
+      }
+    }
   };
   ws.onclose = () => {
     if (stream !== ws) return;
@@ -488,8 +534,254 @@ async function plotRun(id) {
   drawChart($("#run-chart"), [
     { points: t.fx, color: css("--fx") },
     { points: t.fz, color: css("--fz") },
-  ], { xlabel: "blade position x, mm", ylabel: "force, N" });
+  ], { xlabel: "blade position x, mm", force: true });
   $("#panel-run-plot").scrollIntoView({ block: "nearest" });
+}
+
+// ---------------------------------------------------------------- prints
+
+const prints = { id: null, layers: [], pending: false };
+
+async function loadPrints() {
+  const { prints: list } = await api("GET", "/prints");
+  const sel = $("#print-select");
+  const keep = prints.id ?? (list.length ? list[0].id : null);
+  sel.replaceChildren(...list.map((p) => el("option", { value: String(p.id) }, `print ${p.id} · ${p.state} · ${p.next_layer}/${p.layers}`)));
+  if (keep !== null && list.some((p) => p.id === keep)) {
+    sel.value = String(keep);
+    await selectPrint(keep);
+  }
+}
+
+async function selectPrint(id) {
+  prints.id = id;
+  const p = await api("GET", `/prints/${id}`);
+  $("#p-state").textContent = p.state;
+  $("#p-state").dataset.state = p.state;
+  $("#p-layers").textContent = `${p.next_layer} of ${p.layers}`;
+  const opt = $(`#print-select option[value="${id}"]`);
+  if (opt) opt.textContent = `print ${p.id} · ${p.state} · ${p.next_layer}/${p.layers}`;
+  $("#p-message").textContent = p.message || "—";
+  const { layers } = await api("GET", `/prints/${id}/layers`);
+  prints.layers = layers;
+  renderLayerTable();
+  drawPlateMap();
+  drawLayerImage();
+}
+
+/** Reloads the selected print at most every 300 ms (layers come in fast at high time scales). */
+function refreshPrint() {
+  if (prints.pending || prints.id === null) return;
+  prints.pending = true;
+  setTimeout(() => {
+    prints.pending = false;
+    selectPrint(prints.id).catch(() => {});
+  }, 300);
+}
+
+function findings(m) {
+  if (!m) return "";
+  const out = [];
+  if (m.learning) out.push("learning");
+  if (m.short_feed) out.push(`short feed at ${fmt(m.short_feed.x_mm, 1)} mm`);
+  for (const e of m.events) out.push(`${e.class.replace("_", " ")} at ${fmt(e.x_mm, 1)} mm${e.y === null ? "" : `, y ${fmt(e.y, 2)}`}`);
+  if (m.hopping) out.push(`hopping ${fmt(m.hopping.frequency_hz, 0)} Hz`);
+  if (m.drag_ratio !== null && m.classes.includes("drag_drift")) out.push(`drag ×${fmt(m.drag_ratio, 2)}`);
+  return out.join("; ");
+}
+
+function renderLayerTable() {
+  const body = $("#layers-table tbody");
+  body.replaceChildren(
+    ...prints.layers.map((l) =>
+      el(
+        "tr",
+        { "data-layer": String(l.layer), "data-verdict": l.verdict || "" },
+        el("td", {}, l.layer),
+        el("td", {}, el("span", { class: `st ${l.verdict || ""}` }, l.verdict || "—")),
+        el("td", {}, l.monitor ? fmt(l.monitor.drag_n * 1000, 1, "mN") : "—"),
+        el("td", {}, findings(l.monitor)),
+      ),
+    ),
+  );
+}
+
+/** The build platform's extent along the travel, from the reports' bins. */
+function plateRange() {
+  const m = prints.layers.find((l) => l.monitor);
+  if (!m) return [0, 1, 1];
+  const [x0, w] = m.monitor.bins;
+  return [x0, x0 + w * m.monitor.residual_mn.length, w];
+}
+
+const layerColour = (layer, last) => `hsl(${Math.round(240 - (240 * layer) / Math.max(1, last))} 75% 42%)`;
+
+function drawPlateMap() {
+  const canvas = $("#plate-map");
+  const ctx = canvas.getContext("2d");
+  const W = canvas.width;
+  const H = canvas.height;
+  const pad = { l: 50, r: 14, t: 16, b: 34 };
+  ctx.clearRect(0, 0, W, H);
+  ctx.font = "12px system-ui, sans-serif";
+  const [x0, x1] = plateRange();
+  const px = (x) => pad.l + ((x - x0) / (x1 - x0)) * (W - pad.l - pad.r);
+  const py = (y) => pad.t + ((1 - y) / 2) * (H - pad.t - pad.b);
+  ctx.strokeStyle = "#c9ced5";
+  ctx.strokeRect(px(x0), py(1), px(x1) - px(x0), py(-1) - py(1));
+  ctx.fillStyle = "#5c6773";
+  const xt = niceTicks(x0, x1, 7);
+  ctx.textAlign = "center";
+  for (const x of xt.values) ctx.fillText(tickLabel(x, xt.step), px(x), H - pad.b + 16);
+  ctx.fillText("x along the travel, mm", (pad.l + W - pad.r) / 2, H - 4);
+  ctx.textAlign = "right";
+  for (const y of [-1, -0.5, 0, 0.5, 1]) ctx.fillText(String(y), pad.l - 6, py(y) + 4);
+  const last = prints.layers.length ? prints.layers[prints.layers.length - 1].layer : 1;
+  const hits = [];
+  for (const l of prints.layers) {
+    const m = l.monitor;
+    if (!m) continue;
+    ctx.strokeStyle = ctx.fillStyle = layerColour(l.layer, last);
+    if (m.short_feed) {
+      ctx.lineWidth = 4;
+      const y = py(1) - 6;
+      ctx.beginPath();
+      ctx.moveTo(px(m.short_feed.x_mm), y);
+      ctx.lineTo(px(x1), y);
+      ctx.stroke();
+      hits.push({ x: px(m.short_feed.x_mm), y, layer: l.layer, run: l.run, xmm: m.short_feed.x_mm });
+    }
+    ctx.lineWidth = 1.5;
+    for (const e of m.events) {
+      const X = px(e.x_mm);
+      const Y = py(e.y === null ? 0 : e.y);
+      ctx.beginPath();
+      if (e.class === "growing_contact") ctx.fillRect(X - 4, Y - 4, 8, 8);
+      else if (e.class === "debris") {
+        ctx.moveTo(X, Y - 5);
+        ctx.lineTo(X + 5, Y + 4);
+        ctx.lineTo(X - 5, Y + 4);
+        ctx.closePath();
+        ctx.stroke();
+      } else {
+        ctx.arc(X, Y, 5, 0, 2 * Math.PI);
+        ctx.stroke();
+      }
+      hits.push({ x: X, y: Y, layer: l.layer, run: l.run, xmm: e.x_mm });
+    }
+  }
+  canvas.hits = hits;
+  canvas.dataset.events = String(hits.length);
+  $("#plate-layers").textContent = prints.layers.length ? `0 (blue) … ${last} (red)` : "";
+}
+
+function drawLayerImage() {
+  const canvas = $("#layer-image");
+  const ctx = canvas.getContext("2d");
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  const rows = prints.layers.filter((l) => l.monitor && !l.monitor.learning);
+  canvas.rows = rows;
+  canvas.dataset.rows = String(rows.length);
+  if (!rows.length) {
+    $("#image-scale").textContent = "—";
+    return;
+  }
+  const cols = Math.max(...rows.map((l) => l.monitor.residual_mn.length));
+  const all = rows.flatMap((l) => l.monitor.residual_mn.filter((v) => v !== null).map(Math.abs)).sort((a, b) => a - b);
+  // Full scale at the 99th percentile, so one big contact does not wash out the rest.
+  const scale = Math.max(all[Math.floor(all.length * 0.99)] || 1, 1e-3);
+  $("#image-scale").textContent = fmt(scale, 1);
+  const img = new ImageData(cols, rows.length);
+  rows.forEach((l, r) => {
+    l.monitor.residual_mn.forEach((v, c) => {
+      const i = 4 * (r * cols + c);
+      if (v === null) {
+        img.data.set([220, 220, 220, 255], i);
+        return;
+      }
+      const t = Math.max(-1, Math.min(1, v / scale));
+      const hot = [255, Math.round(255 * (1 - t)), Math.round(255 * (1 - t))];
+      const cold = [Math.round(255 * (1 + t)), Math.round(255 * (1 + t)), 255];
+      img.data.set([...(t >= 0 ? hot : cold), 255], i);
+    });
+  });
+  const off = document.createElement("canvas");
+  off.width = cols;
+  off.height = rows.length;
+  off.getContext("2d").putImageData(img, 0, 0);
+  ctx.imageSmoothingEnabled = false;
+  ctx.drawImage(off, 0, 0, canvas.width, canvas.height);
+}
+
+/** The layer's trace around `xmm` (the outbound pass, ±15 mm). */
+async function openLayerTrace(run, layer, xmm) {
+  const text = await api("GET", `/runs/${run}/trace`);
+  const lines = text.trim().split("\n");
+  const head = lines[0].split(",");
+  const [ix, ifx, ifz] = ["x_mm", "fx_n", "fz_n"].map((n) => head.indexOf(n));
+  const fx = [];
+  const fz = [];
+  let far = -Infinity;
+  for (const line of lines.slice(1)) {
+    const r = line.split(",");
+    const x = Number(r[ix]);
+    if (x < far) break; // the return stroke
+    far = x;
+    if (Math.abs(x - xmm) > 15) continue;
+    fx.push([x, Number(r[ifx])]);
+    fz.push([x, Number(r[ifz])]);
+  }
+  const all = fx.concat(fz).map((p) => p[1]);
+  const lo = Math.min(...all);
+  const hi = Math.max(...all);
+  $("#panel-layer-trace").hidden = false;
+  const title = $("#layer-trace-title");
+  title.textContent = `Layer ${layer} (run ${run}) at x ${fmt(xmm, 1)} mm`;
+  title.dataset.layer = String(layer);
+  title.dataset.x = String(xmm);
+  drawChart($("#layer-trace"), [
+    { points: fx, color: css("--fx") },
+    { points: fz, color: css("--fz") },
+    { points: [[xmm, lo], [xmm, hi]], color: "#8a939e", width: 1 },
+  ], { x: [xmm - 15, xmm + 15], xlabel: "blade position x, mm", force: true });
+  $("#panel-layer-trace").scrollIntoView({ block: "nearest" });
+}
+
+/** Canvas coordinates of a click, in the canvas's own pixels. */
+function canvasPoint(canvas, ev) {
+  const r = canvas.getBoundingClientRect();
+  return [((ev.clientX - r.left) / r.width) * canvas.width, ((ev.clientY - r.top) / r.height) * canvas.height];
+}
+
+function setupPrints() {
+  $("#print-select").addEventListener("change", (ev) => selectPrint(Number(ev.target.value)).catch(showError));
+  for (const [id, what] of [["#p-continue", "continue"], ["#p-resume", "resume"], ["#p-cancel", "cancel"]]) {
+    action($(id), async () => {
+      if (prints.id === null) throw new Error("no print selected");
+      await api("POST", `/prints/${prints.id}/${what}`);
+      await selectPrint(prints.id);
+    });
+  }
+  $("#plate-map").addEventListener("click", (ev) => {
+    const canvas = ev.currentTarget;
+    const [x, y] = canvasPoint(canvas, ev);
+    let best = null;
+    for (const h of canvas.hits || []) {
+      const d = Math.hypot(h.x - x, h.y - y);
+      // Ties go to the marker drawn last, the one on top.
+      if (d < 14 && (!best || d <= best.d)) best = { ...h, d };
+    }
+    if (best) openLayerTrace(best.run, best.layer, best.xmm).catch(showError);
+  });
+  $("#layer-image").addEventListener("click", (ev) => {
+    const canvas = ev.currentTarget;
+    const rows = canvas.rows || [];
+    if (!rows.length) return;
+    const [x, y] = canvasPoint(canvas, ev);
+    const l = rows[Math.min(rows.length - 1, Math.floor((y / canvas.height) * rows.length))];
+    const [x0, x1] = plateRange();
+    openLayerTrace(l.run, l.layer, x0 + (x / canvas.width) * (x1 - x0)).catch(showError);
+  });
 }
 
 // ---------------------------------------------------------------- calibration
@@ -651,6 +943,7 @@ async function start() {
   });
   $("#token-button").addEventListener("click", () => askToken());
   setupOperate();
+  setupPrints();
   setupCalibration();
   setupPositioner();
   setupDiscrepancy();

@@ -70,6 +70,21 @@ try {
   step = "see the live chart receive samples";
   await page.waitForFunction(() => Number(document.querySelector("#live-count").dataset.count) >= 200);
   seen.liveSamples = Number(await page.getAttribute("#live-count", "data-count"));
+  // Round ticks, small forces in mN.
+  seen.liveTicks = await page.evaluate(() => {
+    const c = document.querySelector("#live-chart");
+    return { y: c.dataset.yticks, unit: c.dataset.yunit, x: c.dataset.xticks };
+  });
+  {
+    const ys = seen.liveTicks.y.split(" ").map(Number);
+    const steps = ys.slice(1).map((v, i) => +(v - ys[i]).toFixed(9));
+    const step = steps[0];
+    const mant = step / Math.pow(10, Math.floor(Math.log10(step)));
+    if (!steps.every((s) => Math.abs(s - step) < 1e-6 * step) || ![1, 2, 5].some((m) => Math.abs(mant - m) < 1e-6)) {
+      throw new Error(`live chart ticks not round: ${seen.liveTicks.y}`);
+    }
+    if (seen.liveTicks.unit !== "mN") throw new Error(`live chart unit ${seen.liveTicks.unit} for forces below 1 N`);
+  }
   await shot("operate");
 
   step = "see the run in the history as completed";
@@ -139,6 +154,68 @@ try {
   await page.click("button[data-tab=operate]");
   await page.click("#home");
   await page.waitForSelector("#messages .message.info >> text=Axis homed");
+
+  step = "prints: a monitored print with a short feed and a warping part";
+  // Every class only warns here, so the print runs to its end; the
+  // simulated bed runs short at layer 6 and a part rises through the
+  // surface from layer 8.
+  seen.printId = await page.evaluate(async () => {
+    const p = await api("POST", "/prints", {
+      layers: 12, velocity_mm_s: 150, layer_um: 40, dwell_s: 0,
+      monitor: { policy: { short_feed: "warn", growing_contact: "warn" } },
+      sim: {
+        dose_factor: 0.6, dose_from_layer: 6, dose_to_layer: 6,
+        parts: [{ x_mm: 190, y: 0.5, length_mm: 4, top_um: 27.5, rise_um_per_layer: 1.5 }],
+      },
+    });
+    return p.id;
+  });
+  await page.click("button[data-tab=prints]");
+  await page.waitForFunction(() => document.querySelector("#p-state").dataset.state === "completed", null, { timeout: 120000 });
+  await page.waitForFunction(() => Number(document.querySelector("#layer-image").dataset.rows) === 7);
+  await page.waitForFunction(() => Number(document.querySelector("#plate-map").dataset.events) >= 3);
+  seen.printLayers = await page.$$eval("#layers-table tbody tr", (rows) => rows.map((r) => r.dataset.verdict));
+  if (seen.printLayers[6] !== "short_feed") throw new Error(`layer 6 is ${seen.printLayers[6]}`);
+  if (!seen.printLayers.includes("growing_contact")) throw new Error(`no growing contact in ${seen.printLayers}`);
+
+  step = "click the plate map's growing contact: that layer's trace at that x";
+  const target = await page.evaluate(() => {
+    const c = document.querySelector("#plate-map");
+    c.scrollIntoView({ block: "center" });
+    // The marker on top: the last layer's at the part. Markers of the
+    // layers before lie within a pixel of it: any of them is right.
+    const h = c.hits.filter((h) => Math.abs(h.xmm - 192) < 3).pop();
+    const near = c.hits.filter((o) => Math.hypot(o.x - h.x, o.y - h.y) < 3).map((o) => String(o.layer));
+    const r = c.getBoundingClientRect();
+    return { x: r.left + (h.x * r.width) / c.width, y: r.top + (h.y * r.height) / c.height, layers: near, xmm: h.xmm };
+  });
+  await page.mouse.click(target.x, target.y);
+  await page.waitForSelector("#panel-layer-trace:not([hidden])");
+  try {
+    await page.waitForFunction(
+      (t) => {
+        const d = document.querySelector("#layer-trace-title").dataset;
+        return t.layers.includes(d.layer) && Math.abs(Number(d.x) - t.xmm) < 1;
+      },
+      target,
+      { timeout: 20000 },
+    );
+  } catch (e) {
+    throw new Error(`clicked ${JSON.stringify(target)}, the trace shows ${await page.textContent("#layer-trace-title")}`);
+  }
+  seen.layerTrace = await page.textContent("#layer-trace-title");
+  seen.layerTraceTicks = await page.getAttribute("#layer-trace", "data-xticks");
+
+  step = "click the residual image: the trace of that layer";
+  const box = await page.$eval("#layer-image", (c) => {
+    c.scrollIntoView({ block: "center" });
+    const r = c.getBoundingClientRect();
+    return { x: r.left + r.width * 0.25, y: r.top + r.height * 0.95 };
+  });
+  await page.mouse.click(box.x, box.y);
+  await page.waitForFunction(() => document.querySelector("#layer-trace-title").dataset.layer === "11");
+  seen.imageTrace = await page.textContent("#layer-trace-title");
+  await shot("prints");
 
   step = "positioner: the model's loops and two identification sweeps";
   await page.click("button[data-tab=positioner]");
