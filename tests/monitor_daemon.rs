@@ -8,26 +8,10 @@
 mod common;
 
 use std::process::Command;
-use std::time::{Duration, Instant};
 
-use common::Daemon;
+use common::{Daemon, wait_print};
 use serde_json::{Value, json};
 use tungstenite::Message;
-
-fn wait_print(d: &Daemon, id: u64, what: &str, secs: u64, cond: impl Fn(&Value) -> bool) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    loop {
-        let p = d.get_json(&format!("/api/v1/prints/{id}"));
-        if cond(&p) {
-            return p;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "timed out waiting for {what}: {p}"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
 
 /// The daemon with a load-position calibration fitted from a weight
 /// session at three positions (`recoater force fit`), so that its traces

@@ -4,24 +4,13 @@
 
 mod common;
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use common::{Daemon, Trace};
 use serde_json::{Value, json};
 
 fn wait_print(d: &Daemon, id: u64, what: &str, cond: impl Fn(&Value) -> bool) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let p = d.get_json(&format!("/api/v1/prints/{id}"));
-        if cond(&p) {
-            return p;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "timed out waiting for {what}: {p}"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    common::wait_print(d, id, what, 60, cond)
 }
 
 fn post(d: &Daemon, path: &str) -> reqwest::blocking::Response {

@@ -46,6 +46,29 @@ pub fn weight_calibration_csv(positions: &[f64]) -> String {
     s
 }
 
+/// Polls `GET /api/v1/prints/{id}` until `cond` holds (at most `secs`),
+/// and returns the print.
+pub fn wait_print(
+    d: &Daemon,
+    id: u64,
+    what: &str,
+    secs: u64,
+    cond: impl Fn(&Value) -> bool,
+) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        let p = d.get_json(&format!("/api/v1/prints/{id}"));
+        if cond(&p) {
+            return p;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "timed out waiting for {what}: {p}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
