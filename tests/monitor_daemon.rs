@@ -254,6 +254,34 @@ fn bad_monitor_and_simulator_settings_are_refused_and_queue_nothing() {
         "{p}"
     );
     assert_eq!(p["alerts"][0]["action"], "stop", "{p}");
+    // The layers come in pages.
+    let page = d.get_json(&format!("/api/v1/prints/{id}/layers?from=2&limit=3"));
+    let listed: Vec<u64> = page["layers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["layer"].as_u64().unwrap())
+        .collect();
+    assert_eq!(listed, [2, 3, 4], "{page}");
+    assert_eq!(page["next_from"], 5);
+    let last = d.get_json(&format!("/api/v1/prints/{id}/layers?from=6&limit=5"));
+    assert_eq!(last["layers"].as_array().unwrap().len(), 1, "{last}");
+    assert!(last["next_from"].is_null(), "{last}");
+    for (q, status, says) in [
+        (
+            "limit=0",
+            422,
+            "limit = \"0\": must be an integer in 1..=1000",
+        ),
+        ("from=-1", 422, "from = \"-1\""),
+        ("bogus=1", 400, "unknown field `bogus`"),
+    ] {
+        let r = d.get(&format!("/api/v1/prints/{id}/layers?{q}"));
+        assert_eq!(r.status(), status, "{q}");
+        let body: Value = r.json().unwrap();
+        let error = body["error"].as_str().unwrap();
+        assert!(error.contains(says), "{q}: {body}");
+    }
     let s = d.status();
     assert_eq!(s["state"], "idle", "{s}");
     assert_eq!(s["piezo"]["left_v"], 0.0);

@@ -196,9 +196,17 @@ pub fn runs(c: &Client, query: &str) -> Result<String, Failure> {
 /// # Errors
 /// See [`Client::call`].
 pub fn layers(c: &Client, print_id: u64) -> Result<String, Failure> {
-    let page = c.get(&format!("/api/v1/prints/{print_id}/layers"))?;
+    let mut all = Vec::new();
+    let mut from = Some(0);
+    while let Some(f) = from {
+        let page = c.get(&format!(
+            "/api/v1/prints/{print_id}/layers?from={f}&limit=1000"
+        ))?;
+        all.extend(page["layers"].as_array().cloned().unwrap_or_default());
+        from = page["next_from"].as_u64();
+    }
     let mut out = String::from("layer\trun\tstate\tverdict\tdrag_mN\tdrag_ratio\tfindings\n");
-    for l in page["layers"].as_array().into_iter().flatten() {
+    for l in &all {
         let m = &l["monitor"];
         let mut findings = Vec::new();
         if let Some(sf) = m["short_feed"].as_object() {

@@ -562,7 +562,14 @@ async function selectPrint(id) {
   const opt = $(`#print-select option[value="${id}"]`);
   if (opt) opt.textContent = `print ${p.id} · ${p.state} · ${p.next_layer}/${p.layers}`;
   $("#p-message").textContent = p.message || "—";
-  const { layers } = await api("GET", `/prints/${id}/layers`);
+  // The newest 2000 layers at most, a page of 1000 at a time.
+  const layers = [];
+  let from = Math.max(0, p.runs.length - 2000);
+  while (from !== null) {
+    const page = await api("GET", `/prints/${id}/layers?from=${from}&limit=1000`);
+    layers.push(...page.layers);
+    from = page.next_from;
+  }
   prints.layers = layers;
   renderLayerTable();
   drawPlateMap();

@@ -157,19 +157,68 @@ pub(super) async fn get_one(
     Ok(Json(s.jobs.print(print_id(&raw)?)?))
 }
 
+/// Query of `GET /api/v1/prints/{id}/layers`.
+#[derive(Debug, serde::Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub(super) struct LayersQuery {
+    /// First layer listed (0).
+    from: Option<String>,
+    /// Layers per page, 1–1000 (1000).
+    limit: Option<String>,
+}
+
+/// Most layers listed per page.
+const MAX_LAYER_PAGE: u32 = 1000;
+
 #[utoipa::path(get, path = "/api/v1/prints/{id}/layers", tag = "prints", summary = "A print's layers with the layer monitor's verdicts",
-    params(("id" = u64, Path, description = "Print id")),
-    responses((status = 200, description = "`{print_id, layers: [{layer, run, state, verdict, monitor}]}`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+    params(("id" = u64, Path, description = "Print id"), LayersQuery),
+    responses((status = 200, description = "`{print_id, layers: [{layer, run, state, verdict, monitor}], next_from}`: `next_from` is the next page's `from`, null after the last", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 pub(super) async fn layers(
     State(s): State<AppState>,
     Path(raw): Path<String>,
+    q: Result<axum::extract::Query<LayersQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let id = print_id(&raw)?;
+    let q = q
+        .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, e.body_text()))?
+        .0;
+    let number = |field: &'static str,
+                  v: Option<&str>,
+                  default: u32,
+                  range: std::ops::RangeInclusive<u32>| {
+        match v.filter(|v| !v.is_empty()) {
+            None => Ok(default),
+            Some(v) => v
+                .parse::<u32>()
+                .ok()
+                .filter(|n| range.contains(n))
+                .ok_or_else(|| {
+                    ApiError::invalid(
+                        field,
+                        format!(
+                            "{field} = {v:?}: must be an integer in {}..={}",
+                            range.start(),
+                            range.end()
+                        ),
+                    )
+                }),
+        }
+    };
+    let from = number("from", q.from.as_deref(), 0, 0..=u32::MAX)?;
+    let limit = number(
+        "limit",
+        q.limit.as_deref(),
+        MAX_LAYER_PAGE,
+        1..=MAX_LAYER_PAGE,
+    )?;
     let jobs = s.jobs.clone();
-    let layers = tokio::task::spawn_blocking(move || jobs.print_layers(id))
+    let (layers, next) = tokio::task::spawn_blocking(move || jobs.print_layers(id, from, limit))
         .await
         .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("layers: {e}")))??;
-    Ok(Json(json!({ "print_id": id, "layers": layers })))
+    Ok(Json(
+        json!({ "print_id": id, "layers": layers, "next_from": next }),
+    ))
 }
 
 #[utoipa::path(get, path = "/api/v1/prints", tag = "prints", summary = "The newest 100 prints",

@@ -150,14 +150,22 @@ impl Jobs {
         self.runs.prints(None, limit).map_err(store_err)
     }
 
-    /// A print's layers with what the monitor found in each.
+    /// Up to `limit` of a print's layers from layer `from`, with what the
+    /// monitor found in each, and the next page's `from` if there is one.
     ///
     /// # Errors
     /// [`JobError::NotFound`], or a store error.
-    pub fn print_layers(&self, id: u64) -> Result<Vec<PrintLayer>, JobError> {
+    pub fn print_layers(
+        &self,
+        id: u64,
+        from: u32,
+        limit: u32,
+    ) -> Result<(Vec<PrintLayer>, Option<u32>), JobError> {
         let p = self.print(id)?;
-        let mut out = Vec::with_capacity(p.runs.len());
-        for (i, run) in p.runs.iter().enumerate() {
+        let start = (from as usize).min(p.runs.len());
+        let end = (start + limit as usize).min(p.runs.len());
+        let mut out = Vec::with_capacity(end - start);
+        for (i, run) in p.runs.iter().enumerate().take(end).skip(start) {
             let Some(r) = self.runs.lookup(*run).map_err(store_err)? else {
                 continue;
             };
@@ -169,7 +177,8 @@ impl Jobs {
                 monitor: r.monitor,
             });
         }
-        Ok(out)
+        let next = (end < p.runs.len()).then_some(end as u32);
+        Ok((out, next))
     }
 
     /// Queues a print of `layers` layers.
