@@ -356,6 +356,11 @@ fn the_monitor_finds_what_was_injected_blind() {
         "short feeds {sf_found}/{sf_all}"
     );
     assert!(
+        sf_x_err.1 <= 6.0,
+        "run-out located to {:.1} mm (90 %)",
+        sf_x_err.1
+    );
+    assert!(
         ct_found as f64 >= 0.95 * ct_all as f64,
         "contacts {ct_found}/{ct_all}"
     );

@@ -56,7 +56,7 @@ fn a_short_feed_and_a_growing_contact_pause_the_print_and_say_where() {
 
     // Blade mount 30 µm down under a 30 µm reference: the gap is the layer,
     // 40 µm. The part's top reaches it after layer 8 and rises 1.5 µm a
-    // layer (0.075 N a layer at the bed's 0.05 N/µm); layer 6 gets half the
+    // layer (0.075 N a layer at the bed's 0.05 N/µm); layer 6 gets 0.6 of the
     // powder it needs.
     let r = d.post_json(
         "/api/v1/prints",
@@ -87,13 +87,14 @@ fn a_short_feed_and_a_growing_contact_pause_the_print_and_say_where() {
     );
     let l6 = &layers(&d, id)[6];
     assert_eq!(l6["verdict"], "short_feed", "{l6}");
-    // Half the dose runs out half way along the 140 mm build platform
-    // (120–260 mm): at 190 mm, 70 mm uncovered (± the dose's 2 % scatter
-    // and where the drag falls below a fifth of the expected).
+    // 0.6 of the layer's need runs out 0.6 along the 140 mm build platform
+    // (120–260 mm): at 204 mm, 56 mm uncovered (± 2 mm for the dose's 2 %
+    // scatter, and a few bins for the fit).
     let sf = &l6["monitor"]["short_feed"];
     let x = sf["x_mm"].as_f64().unwrap();
-    assert!((170.0..195.0).contains(&x), "run-out at {x} mm: {sf}");
-    assert!(sf["uncovered_mm"].as_f64().unwrap() > 60.0, "{sf}");
+    assert!((199.0..209.0).contains(&x), "run-out at {x} mm: {sf}");
+    let uncovered = sf["uncovered_mm"].as_f64().unwrap();
+    assert!((51.0..61.0).contains(&uncovered), "{sf}");
     // The first five layers taught the monitor.
     for l in &layers(&d, id)[..5] {
         assert_eq!(l["monitor"]["learning"], true, "{l}");

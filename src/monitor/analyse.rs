@@ -307,17 +307,52 @@ impl PrintMonitor {
             if want - got <= 5.0 * e_sd / tot_rows.sqrt() {
                 return None;
             }
-            // The heap thins out before it is gone: the run-out is where
-            // the drag has reached the empty blade's level, within the
-            // noise of a window.
-            for i in start..n {
+            // The heap thins out before it is gone: the drag falls about
+            // linearly to the empty level. The run-out is the corner of a
+            // hinge (a falling line, then the empty level) fitted to the
+            // bins around the first window at the empty level.
+            let level = (start..n).find(|&i| {
                 let (wf, _, wr) = window(i);
-                if wr >= 1.0 && wf / wr - e_mean <= 3.0 * e_sd / wr.sqrt() {
-                    return Some(i.max(start));
-                }
+                wr >= 1.0 && wf / wr - e_mean <= 3.0 * e_sd / wr.sqrt()
+            });
+            if let Some(at) = level {
+                return Some(self.hinge(f, at, e_mean).max(start));
             }
         }
         (start < n).then_some(start)
+    }
+
+    /// The corner of `fx ≈ e + a·(x0 − x)⁺` fitted by least squares to the
+    /// bins from 40 mm before `at` to 20 mm after it, `x0` on the bin grid
+    /// and the slope `a ≥ 0` free: where a thinning heap ran out.
+    fn hinge(&self, f: &LayerFeatures, at: usize, e: f64) -> usize {
+        let s = &self.settings;
+        let per_mm = 1.0 / s.bin_mm;
+        let lo = at.saturating_sub((40.0 * per_mm) as usize);
+        let hi = (at + (20.0 * per_mm) as usize).min(f.bins());
+        let bins: Vec<(f64, f64)> = (lo..hi)
+            .filter(|&i| f.fx[i].is_finite())
+            .map(|i| (i as f64, f.fx[i] - e))
+            .collect();
+        let mut best = (f64::INFINITY, at);
+        for x0 in lo..hi {
+            let x0f = x0 as f64;
+            let (mut sgy, mut sgg) = (0.0, 0.0);
+            for &(x, y) in &bins {
+                let g = (x0f - x).max(0.0);
+                sgy += g * y;
+                sgg += g * g;
+            }
+            let a = if sgg > 0.0 { (sgy / sgg).max(0.0) } else { 0.0 };
+            let sse: f64 = bins
+                .iter()
+                .map(|&(x, y)| (y - a * (x0f - x).max(0.0)).powi(2))
+                .sum();
+            if sse < best.0 {
+                best = (sse, x0);
+            }
+        }
+        best.1
     }
 
     /// Learns the expected drag from the layers kept so far.
