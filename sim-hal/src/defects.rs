@@ -26,6 +26,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::powder::{BladeLoad, PowderBed};
 
+/// Most parts in a print, and most pieces of debris in one layer.
+pub const MAX_PARTS: usize = 50;
+
+/// Most debris entries in a print.
+pub const MAX_DEBRIS: usize = 1000;
+
 /// A part on the plate whose top stands above (or, negative, below) the
 /// powder surface and rises from layer to layer (warping).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -235,8 +241,30 @@ impl PrintDefects {
         if let Some(d) = &self.drag_drift {
             check("drag_drift.per_layer", d.per_layer, -0.5, 0.5)?;
         }
-        if self.parts.len() + self.debris.len() > 1000 {
-            return Err(bad("parts", "at most 1000 parts and debris in all"));
+        // Every active part and piece of debris is checked at each bridge
+        // sample: keep the plant's work per sample bounded.
+        if self.parts.len() > MAX_PARTS {
+            return Err(bad(
+                "parts",
+                format!("{} parts: at most {MAX_PARTS}", self.parts.len()),
+            ));
+        }
+        if self.debris.len() > MAX_DEBRIS {
+            return Err(bad(
+                "debris",
+                format!("{} entries: at most {MAX_DEBRIS}", self.debris.len()),
+            ));
+        }
+        let mut per_layer = std::collections::HashMap::new();
+        for d in &self.debris {
+            let n = per_layer.entry(d.layer).or_insert(0usize);
+            *n += 1;
+            if *n > MAX_PARTS {
+                return Err(bad(
+                    "debris",
+                    format!("layer {}: more than {MAX_PARTS} pieces of debris", d.layer),
+                ));
+            }
         }
         Ok(())
     }
@@ -438,6 +466,32 @@ mod tests {
             ..PrintDefects::default()
         };
         assert_eq!(d.validate(&bed).unwrap_err().field, "hopping.frequency_hz");
+        let part = Part {
+            x_mm: 150.0,
+            y: 0.0,
+            length_mm: 3.0,
+            top_um: 0.0,
+            rise_um_per_layer: 0.0,
+        };
+        let d = PrintDefects {
+            parts: vec![part; MAX_PARTS + 1],
+            ..PrintDefects::default()
+        };
+        assert_eq!(d.validate(&bed).unwrap_err().field, "parts");
+        let piece = Debris {
+            layer: 3,
+            x_mm: 150.0,
+            y: 0.0,
+            height_um: 60.0,
+            length_mm: 1.0,
+        };
+        let d = PrintDefects {
+            debris: vec![piece; MAX_PARTS + 1],
+            ..PrintDefects::default()
+        };
+        let e = d.validate(&bed).unwrap_err();
+        assert_eq!(e.field, "debris");
+        assert!(e.why.contains("layer 3"), "{e}");
     }
 
     #[test]
