@@ -219,6 +219,44 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_written_trace_reads_back_and_a_bad_row_is_named_by_its_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("trace.csv");
+        let mut w = TraceWriter::create(&path).unwrap();
+        let rows = [
+            TraceRow {
+                t_s: 0.001,
+                x_mm: 120.5,
+                fx_n: 0.0123,
+                fz_n: -0.0045,
+                uv: [1.0, -2.0, 3.5, 0.25],
+                position: Some(0.5),
+            },
+            TraceRow {
+                t_s: 0.002,
+                x_mm: 120.6,
+                fx_n: 0.0124,
+                fz_n: 0.001,
+                uv: [0.0; 4],
+                position: None,
+            },
+        ];
+        for r in &rows {
+            w.write(r).unwrap();
+        }
+        w.finish().unwrap();
+        assert_eq!(read_rows(&path).unwrap(), rows);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let broken = text.replace("120.6000", "x");
+        let e = parse_rows(&broken).unwrap_err();
+        assert!(e.starts_with("line 3:"), "{e}");
+        assert_eq!(
+            parse_rows("t_s,x\n").unwrap_err(),
+            "line 1: not a trace header"
+        );
+    }
+
+    #[test]
     fn summary_of_known_values() {
         let mut a = SummaryAcc::default();
         for (x, z) in [(1.0, -1.0), (2.0, -2.0), (3.0, -3.0)] {

@@ -428,3 +428,85 @@ impl LayerReport {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_verdict_is_the_most_severe_class_and_ok_only_alone() {
+        let mut r = LayerReport {
+            layer: 3,
+            verdict: Verdict::Ok,
+            classes: Vec::new(),
+            learning: false,
+            drag_n: 0.02,
+            drag_ratio: Some(1.3),
+            short_feed: None,
+            events: vec![Event {
+                class: Verdict::Debris,
+                x_mm: 150.0,
+                y: Some(0.2),
+                length_mm: 1.0,
+                peak_fx_n: 0.01,
+                peak_fz_n: 0.012,
+                impulse_n_s: 1e-4,
+                sigma: 9.0,
+                layers_seen: 1,
+            }],
+            hopping: None,
+            bins: [120.0, 0.5],
+            residual_mn: Vec::new(),
+            cost_ms: 0.1,
+        };
+        r.classify(true);
+        assert_eq!(r.verdict, Verdict::Debris);
+        assert_eq!(r.classes, [Verdict::Debris, Verdict::DragDrift]);
+        assert!(
+            r.describe()
+                .starts_with("layer 3: debris at x 150.0 mm, +0.20"),
+            "{}",
+            r.describe()
+        );
+        r.short_feed = Some(ShortFeed {
+            x_mm: 200.0,
+            uncovered_mm: 60.0,
+        });
+        r.classify(false);
+        assert_eq!(r.verdict, Verdict::ShortFeed);
+        r.short_feed = None;
+        r.events.clear();
+        r.classify(false);
+        assert_eq!(r.classes, [Verdict::Ok]);
+        assert_eq!(r.describe(), "ok");
+    }
+
+    #[test]
+    fn default_policy_pauses_for_growing_contact_and_short_feed_only() {
+        let p = Policy::default();
+        for v in Verdict::SEVERITY {
+            let want = match v {
+                Verdict::GrowingContact | Verdict::ShortFeed => Action::Pause,
+                Verdict::Ok => Action::Record,
+                _ => Action::Warn,
+            };
+            assert_eq!(p.action(v), want, "{v:?}");
+        }
+        assert!(Action::Stop > Action::Pause && Action::Pause > Action::Warn);
+    }
+
+    #[test]
+    fn settings_out_of_range_are_named() {
+        MonitorSettings::default().validate().unwrap();
+        let bad = |f: fn(&mut MonitorSettings)| {
+            let mut s = MonitorSettings::default();
+            f(&mut s);
+            s.validate().unwrap_err().0
+        };
+        assert_eq!(bad(|s| s.bin_mm = 0.0), "monitor.bin_mm");
+        assert_eq!(bad(|s| s.learn_layers = 2), "monitor.learn_layers");
+        assert_eq!(bad(|s| s.event_sigma = f64::NAN), "monitor.event_sigma");
+        assert_eq!(bad(|s| s.hop_max_hz = 10.0), "monitor.hop_max_hz");
+        assert_eq!(bad(|s| s.build_end_mm = 121.0), "monitor.build_end_mm");
+    }
+}
