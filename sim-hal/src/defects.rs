@@ -344,45 +344,42 @@ impl LayerDefects {
     /// `v_mm_s`, gaps under its two ends `gap_left_um`/`gap_right_um`
     /// (hopping already included), each load at its own place along the
     /// blade.
-    pub fn loads(
-        &self,
-        bed: &PowderBed,
+    pub fn loads<'a>(
+        &'a self,
+        bed: &'a PowderBed,
         x_mm: f64,
         v_mm_s: f64,
         hop_um: f64,
         gap_left_um: f64,
         gap_right_um: f64,
-    ) -> Vec<BladeLoad> {
-        let mut out = Vec::new();
-        if v_mm_s <= 0.0 {
-            return out;
-        }
-        for b in &self.bumps {
-            if x_mm < b.x_mm || x_mm >= b.x_mm + b.length_mm {
-                continue;
-            }
-            let s = 0.5 * (b.y + 1.0);
-            let gap = gap_left_um + s * (gap_right_um - gap_left_um);
-            let pen = b.height_um - gap;
-            if pen > 0.0 {
-                let fz = bed.dig_stiffness_n_per_um * pen;
-                out.push(BladeLoad {
-                    fx_n: 0.8 * fz,
-                    fz_n: fz,
-                    position: b.y,
-                });
-            }
-        }
-        if self.hop.is_some() && bed.over_powder(x_mm) {
-            // The blade pressing down (hop < 0) compacts the powder under
-            // it, which pushes back up; rising, it unloads.
-            out.push(BladeLoad {
-                fx_n: 0.0,
-                fz_n: -bed.compaction_n_per_um * hop_um,
-                position: 0.0,
+    ) -> impl Iterator<Item = BladeLoad> + 'a {
+        // An iterator, not a vector: this runs at every bridge sample.
+        let moving = v_mm_s > 0.0;
+        let contacts = self
+            .bumps
+            .iter()
+            .filter(move |b| moving && x_mm >= b.x_mm && x_mm < b.x_mm + b.length_mm)
+            .filter_map(move |b| {
+                let s = 0.5 * (b.y + 1.0);
+                let gap = gap_left_um + s * (gap_right_um - gap_left_um);
+                let pen = b.height_um - gap;
+                (pen > 0.0).then(|| {
+                    let fz = bed.dig_stiffness_n_per_um * pen;
+                    BladeLoad {
+                        fx_n: 0.8 * fz,
+                        fz_n: fz,
+                        position: b.y,
+                    }
+                })
             });
-        }
-        out
+        // The blade pressing down (hop < 0) compacts the powder under it,
+        // which pushes back up; rising, it unloads.
+        let hop = (moving && self.hop.is_some() && bed.over_powder(x_mm)).then(|| BladeLoad {
+            fx_n: 0.0,
+            fz_n: -bed.compaction_n_per_um * hop_um,
+            position: 0.0,
+        });
+        contacts.chain(hop)
     }
 }
 
@@ -408,20 +405,19 @@ mod tests {
         assert_eq!(l3.bumps[0].height_um, 25.0);
         // Gap 20 µm at the part (y = 0.5: three quarters towards the right
         // end, gaps 16 and 21.33 µm): 25 − 20 = 5 µm at 0.05 N/µm.
-        let loads = l3.loads(&bed, 181.0, 100.0, 0.0, 16.0, 16.0 + 4.0 / 0.75);
+        let loads: Vec<BladeLoad> = l3
+            .loads(&bed, 181.0, 100.0, 0.0, 16.0, 16.0 + 4.0 / 0.75)
+            .collect();
         assert_eq!(loads.len(), 1);
         assert!((loads[0].fz_n - 0.25).abs() < 1e-9, "{loads:?}");
         assert!((loads[0].fx_n - 0.2).abs() < 1e-9);
         assert_eq!(loads[0].position, 0.5);
         // Before and after the part, nothing.
-        assert!(l3.loads(&bed, 179.9, 100.0, 0.0, 20.0, 20.0).is_empty());
-        assert!(l3.loads(&bed, 184.0, 100.0, 0.0, 20.0, 20.0).is_empty());
+        assert_eq!(l3.loads(&bed, 179.9, 100.0, 0.0, 20.0, 20.0).count(), 0);
+        assert_eq!(l3.loads(&bed, 184.0, 100.0, 0.0, 20.0, 20.0).count(), 0);
         // Layer 1: top 15 µm under a 20 µm gap, no contact.
-        assert!(
-            d.at_layer(1, &bed)
-                .loads(&bed, 181.0, 100.0, 0.0, 20.0, 20.0)
-                .is_empty()
-        );
+        let layer1 = d.at_layer(1, &bed);
+        assert_eq!(layer1.loads(&bed, 181.0, 100.0, 0.0, 20.0, 20.0).count(), 0);
     }
 
     #[test]
