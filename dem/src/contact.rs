@@ -320,25 +320,59 @@ impl ContactModel {
     /// stiffness dF/dδ there, for reduced radius `r_star_m`.
     #[inline]
     pub fn elastic(&self, delta_m: f64, r_star_m: f64) -> (f64, f64) {
+        self.elastic_with(self.spring_prefactor(r_star_m), delta_m)
+    }
+
+    /// The overlap-independent factor of the elastic force: linear, the
+    /// stiffness k; Hertz, k_h = (4/3) E* √R*.
+    #[inline]
+    fn spring_prefactor(&self, r_star_m: f64) -> f64 {
         match self.law {
-            NormalLaw::LinearSpring => (self.stiffness * delta_m, self.stiffness),
+            NormalLaw::LinearSpring => self.stiffness,
+            NormalLaw::Hertz => 4.0 / 3.0 * self.stiffness * r_star_m.sqrt(),
+        }
+    }
+
+    /// Elastic force and tangent stiffness from the spring prefactor.
+    #[inline(always)]
+    fn elastic_with(&self, k: f64, delta_m: f64) -> (f64, f64) {
+        match self.law {
+            NormalLaw::LinearSpring => (k * delta_m, k),
             NormalLaw::Hertz => {
-                let kh = 4.0 / 3.0 * self.stiffness * r_star_m.sqrt();
                 let s = delta_m.sqrt();
-                (kh * delta_m * s, 1.5 * kh * s)
+                (k * delta_m * s, 1.5 * k * s)
             }
         }
     }
 
-    /// Normal damping coefficient, N·s/m, at overlap `delta_m`.
+    /// Everything about a pair that does not change while it is listed:
+    /// reduced radius and mass, the spring and damper prefactors and the
+    /// particle–particle pull-off force. The pair loop takes these from the
+    /// neighbour list instead of recomputing two divisions and up to two
+    /// square roots per contact and step; the arithmetic is the same, so
+    /// are the results.
     #[inline]
-    fn damper(&self, delta_m: f64, r_star_m: f64, m_star_kg: f64) -> f64 {
+    pub fn pair_consts(&self, r_star_m: f64, m_star_kg: f64, inter: &Interaction) -> PairConsts {
+        let k = self.spring_prefactor(r_star_m);
+        let damper = match self.law {
+            NormalLaw::LinearSpring => 2.0 * self.damping * (m_star_kg * k).sqrt(),
+            NormalLaw::Hertz => self.damping * (m_star_kg * k).sqrt(),
+        };
+        PairConsts {
+            r_star_m,
+            spring: k,
+            damper,
+            pull_off_n: inter.pull_off_per_radius_n_m * r_star_m,
+        }
+    }
+
+    /// Normal damping coefficient, N·s/m, at overlap `delta_m` (Hertz: the
+    /// prefactor times δ^{1/4}).
+    #[inline(always)]
+    fn damper_with(&self, c0: f64, delta_m: f64) -> f64 {
         match self.law {
-            NormalLaw::LinearSpring => 2.0 * self.damping * (m_star_kg * self.stiffness).sqrt(),
-            NormalLaw::Hertz => {
-                let kh = 4.0 / 3.0 * self.stiffness * r_star_m.sqrt();
-                self.damping * (m_star_kg * kh).sqrt() * delta_m.sqrt().sqrt()
-            }
+            NormalLaw::LinearSpring => c0,
+            NormalLaw::Hertz => c0 * delta_m.sqrt().sqrt(),
         }
     }
 
@@ -358,7 +392,11 @@ impl ContactModel {
     /// ```
     #[inline]
     pub fn adhesion(&self, delta_m: f64, r_star_m: f64, inter: &Interaction) -> f64 {
-        let f0 = inter.pull_off_per_radius_n_m * r_star_m;
+        self.adhesion_with(inter.pull_off_per_radius_n_m * r_star_m, delta_m)
+    }
+
+    #[inline(always)]
+    fn adhesion_with(&self, f0: f64, delta_m: f64) -> f64 {
         if delta_m >= 0.0 {
             f0
         } else if self.adhesion_cutoff_m > 0.0 && -delta_m < self.adhesion_cutoff_m {
@@ -369,13 +407,16 @@ impl ContactModel {
     }
 
     /// Force, tangential-force torque factor and rolling torque of one
-    /// interaction. `hist` is the contact's spring history: tangential
-    /// displacement (0..3) and rolling displacement (3..6), m; it is reset
-    /// when the surfaces separate.
+    /// interaction with kinematics `c`, for a pair whose constants `pc`
+    /// come from [`ContactModel::pair_consts`] with the same `inter`.
+    /// `hist` is the contact's spring history: tangential displacement
+    /// (0..3) and rolling displacement (3..6), m; it is reset when the
+    /// surfaces separate.
     #[inline(always)]
     pub fn interact(
         &self,
         inter: &Interaction,
+        pc: &PairConsts,
         c: &ContactState,
         hist: &mut [f64; 6],
         dt: f64,
@@ -384,17 +425,17 @@ impl ContactModel {
         let delta = c.overlap_m;
         if delta <= 0.0 {
             *hist = [0.0; 6];
-            let fa = self.adhesion(delta, c.r_star_m, inter);
+            let fa = self.adhesion_with(pc.pull_off_n, delta);
             return ContactForce {
                 force: scale(n, -fa),
                 lever: [0.0; 3],
                 rolling_torque: [0.0; 3],
             };
         }
-        let (fel, kn_tan) = self.elastic(delta, c.r_star_m);
-        let fpo = inter.pull_off_per_radius_n_m * c.r_star_m;
+        let (fel, kn_tan) = self.elastic_with(pc.spring, delta);
+        let fpo = pc.pull_off_n;
         let vn = dot(c.v_rel, n);
-        let cn = self.damper(delta, c.r_star_m, c.m_star_kg);
+        let cn = self.damper_with(pc.damper, delta);
         let fn_total = fel - cn * vn - fpo;
         // Adhesion loads the contact like an extra normal force: the
         // friction limits use the elastic force plus the pull-off force.
@@ -428,7 +469,7 @@ impl ContactModel {
         let kr = self.kr_ratio * kt;
         let mur = inter.rolling_friction;
         if mur > 0.0 && kr > 0.0 {
-            let vr = scale(cross(c.omega_rel, n), c.r_star_m);
+            let vr = scale(cross(c.omega_rel, n), pc.r_star_m);
             let mut xr = project_keep_length([hist[3], hist[4], hist[5]], n);
             xr = add(xr, scale(vr, dt));
             let cr = self.kr_ratio * ct;
@@ -442,7 +483,7 @@ impl ContactModel {
             hist[3] = xr[0];
             hist[4] = xr[1];
             hist[5] = xr[2];
-            torque_r = scale(cross(n, fr), c.r_star_m);
+            torque_r = scale(cross(n, fr), pc.r_star_m);
         } else {
             hist[3] = 0.0;
             hist[4] = 0.0;
@@ -454,6 +495,20 @@ impl ContactModel {
             rolling_torque: torque_r,
         }
     }
+}
+
+/// The parts of a contact law that depend only on the pair (see
+/// [`ContactModel::pair_consts`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PairConsts {
+    /// Reduced radius R*, m.
+    pub r_star_m: f64,
+    /// Spring prefactor: linear k, N/m; Hertz k_h = (4/3) E* √R*, N/m^{3/2}.
+    pub spring: f64,
+    /// Damper prefactor: linear 2ζ√(m* k), N·s/m; Hertz α√(m* k_h).
+    pub damper: f64,
+    /// Pull-off force 4πγR*, N.
+    pub pull_off_n: f64,
 }
 
 /// Kinematics of one interaction, as seen from particle *i*.
@@ -468,10 +523,6 @@ pub struct ContactState {
     pub v_rel: [f64; 3],
     /// ω_i − ω_j, rad/s.
     pub omega_rel: [f64; 3],
-    /// Reduced radius R*, m.
-    pub r_star_m: f64,
-    /// Reduced mass m*, kg.
-    pub m_star_kg: f64,
 }
 
 /// Result of one interaction.
@@ -550,13 +601,12 @@ mod tests {
             overlap_m: 1e-7,
             v_rel: [0.1, 0.0, 0.0],
             omega_rel: [0.0; 3],
-            r_star_m: 8.5e-6,
-            m_star_kg: 4.5e-11,
         };
+        let pc = m.pair_consts(8.5e-6, 4.5e-11, &m.particle);
         let mut h = [0.0; 6];
         let mut last = ContactForce::default();
         for _ in 0..1000 {
-            last = m.interact(&m.particle, &c, &mut h, 1e-7);
+            last = m.interact(&m.particle, &pc, &c, &mut h, 1e-7);
         }
         let (fel, _) = m.elastic(1e-7, 8.5e-6);
         let fpo = m.particle.pull_off_per_radius_n_m * 8.5e-6;
@@ -567,7 +617,7 @@ mod tests {
             overlap_m: -1.0,
             ..c
         };
-        m.interact(&m.particle, &sep, &mut h, 1e-7);
+        m.interact(&m.particle, &pc, &sep, &mut h, 1e-7);
         assert_eq!(h, [0.0; 6]);
     }
 }

@@ -11,7 +11,9 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::contact::{ContactModel, ContactState, Interaction, add, cross, dot, scale, sub};
+use super::contact::{
+    ContactModel, ContactState, Interaction, PairConsts, add, cross, dot, scale, sub,
+};
 use super::geometry::Wall;
 use super::neighbors::{Domain, NeighborList};
 
@@ -98,6 +100,10 @@ pub struct Simulation {
     nlist: NeighborList,
     pair_hist: Vec<[f64; 6]>,
     pair_hist_new: Vec<[f64; 6]>,
+    /// Per listed pair: the squared centre distance below which it
+    /// interacts, and its constants.
+    pair_reach2: Vec<f64>,
+    pair_consts: Vec<PairConsts>,
     old_offsets: Vec<u32>,
     old_neighbors: Vec<u32>,
     /// `spills[k][t]`: forces that chunk `k` found on particles of chunk
@@ -159,6 +165,8 @@ impl Simulation {
             nlist: NeighborList::new(cfg.skin_m),
             pair_hist: Vec::new(),
             pair_hist_new: Vec::new(),
+            pair_reach2: Vec::new(),
+            pair_consts: Vec::new(),
             old_offsets: Vec::new(),
             old_neighbors: Vec::new(),
             spills: Vec::new(),
@@ -438,6 +446,22 @@ impl Simulation {
             }
         }
         std::mem::swap(&mut self.pair_hist, &mut self.pair_hist_new);
+        self.pair_reach2.clear();
+        self.pair_consts.clear();
+        let model = &self.cfg.contact;
+        for i in 0..self.pos.len() {
+            let (ri, mi) = (self.radius[i], self.mass[i]);
+            for &j in self.nlist.row(i) {
+                let (rj, mj) = (self.radius[j as usize], self.mass[j as usize]);
+                let reach = ri + rj + range;
+                self.pair_reach2.push(reach * reach);
+                self.pair_consts.push(model.pair_consts(
+                    ri * rj / (ri + rj),
+                    mi * mj / (mi + mj),
+                    &model.particle,
+                ));
+            }
+        }
         self.dirty = false;
         self.chunk_disp2.iter_mut().for_each(|d| *d = 0.0);
     }
@@ -548,6 +572,7 @@ impl Simulation {
         let wall_inter = &wall_inter;
         let offsets = &self.nlist.offsets;
         let neighbors = &self.nlist.neighbors;
+        let (reach2, consts) = (&self.pair_reach2, &self.pair_consts);
         // Split the per-chunk mutable state.
         struct Work<'a> {
             lo: usize,
@@ -601,32 +626,29 @@ impl Simulation {
                 let mut fi = [0.0; 3];
                 let mut ti = [0.0; 3];
                 let (r0, r1) = (offsets[i] as usize, offsets[i + 1] as usize);
-                for (k, &j) in neighbors.iter().enumerate().take(r1).skip(r0) {
-                    let j = j as usize;
+                for k in r0..r1 {
+                    let j = neighbors[k] as usize;
                     let h = &mut w.hist[k - base];
-                    let rj = radius[j];
                     let d = domain.delta(pi, pos[j]);
                     let dist2 = dot(d, d);
-                    let reach = ri + rj + reach_extra;
-                    if dist2 >= reach * reach {
+                    if dist2 >= reach2[k] {
                         *h = [0.0; 6];
                         continue;
                     }
+                    let pc = &consts[k];
+                    let rj = radius[j];
                     let dist = dist2.sqrt();
                     let nrm = scale(d, 1.0 / dist);
                     let (vj, wj) = (vpred[j], wpred[j]);
                     let spin = add(scale(wi, ri), scale(wj, rj));
                     let v_rel = sub(sub(vi, vj), cross(spin, nrm));
-                    let mj = mass[j];
                     let st = ContactState {
                         n: nrm,
                         overlap_m: ri + rj - dist,
                         v_rel,
                         omega_rel: sub(wi, wj),
-                        r_star_m: ri * rj / (ri + rj),
-                        m_star_kg: mi * mj / (mi + mj),
                     };
-                    let cf = model.interact(&model.particle, &st, h, dt);
+                    let cf = model.interact(&model.particle, pc, &st, h, dt);
                     fi = add(fi, cf.force);
                     ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
                     let fj = scale(cf.force, -1.0);
@@ -657,10 +679,10 @@ impl Simulation {
                         overlap_m: overlap,
                         v_rel,
                         omega_rel: wi,
-                        r_star_m: ri,
-                        m_star_kg: mi,
                     };
-                    let cf = model.interact(&wall_inter[wk], &st, h, dt);
+                    let inter = &wall_inter[wk];
+                    let pc = model.pair_consts(ri, mi, inter);
+                    let cf = model.interact(inter, &pc, &st, h, dt);
                     fi = add(fi, cf.force);
                     ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
                     w.wforce[wk] = sub(w.wforce[wk], cf.force);
