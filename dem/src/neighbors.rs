@@ -123,6 +123,25 @@ impl NeighborList {
         self.builds
     }
 
+    /// Heap memory held by the list and its build buffers, bytes.
+    pub fn memory_bytes(&self) -> usize {
+        fn cap<T>(v: &Vec<T>) -> usize {
+            v.capacity() * std::mem::size_of::<T>()
+        }
+        cap(&self.offsets)
+            + cap(&self.neighbors)
+            + cap(&self.ref_pos)
+            + cap(&self.cell_start)
+            + cap(&self.cell_items)
+            + cap(&self.cell_of)
+            + cap(&self.chunk_rows)
+            + self
+                .chunk_rows
+                .iter()
+                .map(|(a, b)| cap(a) + cap(b))
+                .sum::<usize>()
+    }
+
     /// Number of listed pairs.
     pub fn len(&self) -> usize {
         self.neighbors.len()

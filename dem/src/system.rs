@@ -95,6 +95,13 @@ pub struct Simulation {
     active: Vec<bool>,
     density: f64,
     walls: Vec<Wall>,
+    /// Per particle (compressed rows): the walls it may touch before the
+    /// next neighbour rebuild. A wall at rest is left out of a particle's
+    /// row while it is farther than the adhesion range plus the skin; a
+    /// moving wall is in every row.
+    wall_offsets: Vec<u32>,
+    wall_cands: Vec<u16>,
+    walls_changed: bool,
     wall_hist: Vec<[f64; 6]>,
     wall_force: Vec<[f64; 3]>,
     nlist: NeighborList,
@@ -121,10 +128,6 @@ pub struct Simulation {
 /// Below this many particles the chunks run one after the other on the
 /// calling thread: waking the pool costs more than it saves.
 pub const PARALLEL_MIN_PARTICLES: usize = 3000;
-
-fn parallel(n: usize) -> bool {
-    n >= PARALLEL_MIN_PARTICLES
-}
 
 /// Particles per chunk for `n` particles (depends on `n` only).
 fn chunk_len(n: usize) -> usize {
@@ -160,6 +163,9 @@ impl Simulation {
             active: Vec::new(),
             density: density_kg_m3,
             walls: Vec::new(),
+            wall_offsets: Vec::new(),
+            wall_cands: Vec::new(),
+            walls_changed: true,
             wall_hist: Vec::new(),
             wall_force: Vec::new(),
             nlist: NeighborList::new(cfg.skin_m),
@@ -178,6 +184,14 @@ impl Simulation {
             steps: 0,
             times: StageTimes::default(),
         }
+    }
+
+    /// Whether a stage runs its chunks on the pool: with enough particles
+    /// and more than one worker (a one-thread pool would only add a hand-off
+    /// to another thread and back per stage). The chunks and the order of
+    /// every sum are the same either way.
+    fn parallel(&self, n: usize) -> bool {
+        n >= PARALLEL_MIN_PARTICLES && self.pool.current_num_threads() > 1
     }
 
     /// The settings.
@@ -216,6 +230,7 @@ impl Simulation {
     pub fn add_wall(&mut self, wall: Wall) -> usize {
         assert!(wall.is_valid(), "not a solid wall: {:?}", wall.shape);
         let nw = self.walls.len();
+        assert!(nw < usize::from(u16::MAX), "more than 65,535 walls");
         let n = self.pos.len();
         let mut h = Vec::with_capacity(n * (nw + 1));
         for i in 0..n {
@@ -225,6 +240,7 @@ impl Simulation {
         self.wall_hist = h;
         self.walls.push(wall);
         self.wall_force.push([0.0; 3]);
+        self.walls_changed = true;
         self.forces_valid = false;
         nw
     }
@@ -236,6 +252,7 @@ impl Simulation {
 
     /// Wall `w`, to change its velocity or position.
     pub fn wall_mut(&mut self, w: usize) -> &mut Wall {
+        self.walls_changed = true;
         &mut self.walls[w]
     }
 
@@ -343,6 +360,49 @@ impl Simulation {
     pub fn neighbor_pairs(&self) -> usize {
         self.nlist.len()
     }
+    /// Heap memory held by the particles, walls, neighbour list, contact
+    /// histories and step buffers, bytes (vector capacities; the thread
+    /// pool's stacks are not counted).
+    pub fn memory_bytes(&self) -> usize {
+        fn cap<T>(v: &Vec<T>) -> usize {
+            v.capacity() * std::mem::size_of::<T>()
+        }
+        let nested = |v: &Vec<Vec<Vec<Spill>>>| -> usize {
+            cap(v)
+                + v.iter()
+                    .map(|w| cap(w) + w.iter().map(cap).sum::<usize>())
+                    .sum::<usize>()
+        };
+        cap(&self.pos)
+            + cap(&self.vel)
+            + cap(&self.omega)
+            + cap(&self.vpred)
+            + cap(&self.wpred)
+            + cap(&self.acc)
+            + cap(&self.radius)
+            + cap(&self.mass)
+            + cap(&self.inv_mass)
+            + cap(&self.inv_inertia)
+            + cap(&self.ext_force)
+            + cap(&self.fixed)
+            + cap(&self.active)
+            + cap(&self.walls)
+            + cap(&self.wall_offsets)
+            + cap(&self.wall_cands)
+            + cap(&self.wall_hist)
+            + cap(&self.wall_force)
+            + self.nlist.memory_bytes()
+            + cap(&self.pair_hist)
+            + cap(&self.pair_hist_new)
+            + cap(&self.pair_reach2)
+            + cap(&self.pair_consts)
+            + cap(&self.old_offsets)
+            + cap(&self.old_neighbors)
+            + nested(&self.spills)
+            + cap(&self.chunk_wall_force)
+            + self.chunk_wall_force.iter().map(cap).sum::<usize>()
+            + cap(&self.chunk_disp2)
+    }
     /// Translational kinetic energy of the active, free particles, J.
     pub fn kinetic_energy_j(&self) -> f64 {
         (0..self.len())
@@ -403,6 +463,9 @@ impl Simulation {
         let lim = 0.25 * self.cfg.skin_m * self.cfg.skin_m;
         let moved = self.chunk_disp2.iter().any(|&d| d > lim);
         if !(force || self.dirty || moved) {
+            if self.walls_changed {
+                self.build_wall_candidates();
+            }
             return;
         }
         let range = self.cfg.contact.adhesion_cutoff_m;
@@ -464,10 +527,42 @@ impl Simulation {
         }
         self.dirty = false;
         self.chunk_disp2.iter_mut().for_each(|d| *d = 0.0);
+        self.build_wall_candidates();
+    }
+
+    /// Rebuilds each particle's row of walls it may touch. A particle moves
+    /// less than half the skin between neighbour rebuilds, and this runs at
+    /// every one of them and whenever a wall was added or changed, so a
+    /// wall at rest whose surface is beyond the adhesion range plus a whole
+    /// skin cannot come into range before the next build. Its spring
+    /// history is cleared here, as the force loop would clear it at this
+    /// step for a wall out of range; results are those of checking every
+    /// wall every step.
+    fn build_wall_candidates(&mut self) {
+        let margin = self.cfg.contact.adhesion_cutoff_m + self.cfg.skin_m;
+        let nw = self.walls.len();
+        self.wall_offsets.clear();
+        self.wall_cands.clear();
+        self.wall_offsets.push(0);
+        for i in 0..self.pos.len() {
+            if self.active[i] {
+                for (w, wall) in self.walls.iter().enumerate() {
+                    let moving = wall.velocity_m_s != [0.0; 3];
+                    if moving || wall.distance(self.pos[i]).0 - self.radius[i] < margin {
+                        self.wall_cands.push(w as u16);
+                    } else {
+                        self.wall_hist[i * nw + w] = [0.0; 6];
+                    }
+                }
+            }
+            self.wall_offsets.push(self.wall_cands.len() as u32);
+        }
+        self.walls_changed = false;
     }
 
     fn kick_drift(&mut self) {
         let n = self.pos.len();
+        let par = self.parallel(n);
         let cl = chunk_len(n);
         let chunks = n.div_ceil(cl);
         self.chunk_disp2.resize(chunks, 0.0);
@@ -527,7 +622,7 @@ impl Simulation {
             }
             **d2 = d2.max(worst);
         };
-        if parallel(n) {
+        if par {
             self.pool.install(|| work.par_iter_mut().for_each(f));
         } else {
             work.iter_mut().for_each(f);
@@ -536,6 +631,7 @@ impl Simulation {
 
     fn compute_forces(&mut self) {
         let n = self.pos.len();
+        let par = self.parallel(n);
         let cl = chunk_len(n);
         let chunks = n.div_ceil(cl);
         let nw = self.walls.len();
@@ -573,6 +669,7 @@ impl Simulation {
         let offsets = &self.nlist.offsets;
         let neighbors = &self.nlist.neighbors;
         let (reach2, consts) = (&self.pair_reach2, &self.pair_consts);
+        let (wall_offsets, wall_cands) = (&self.wall_offsets, &self.wall_cands);
         // Split the per-chunk mutable state.
         struct Work<'a> {
             lo: usize,
@@ -665,7 +762,10 @@ impl Simulation {
                         });
                     }
                 }
-                for (wk, wall) in walls.iter().enumerate() {
+                let (c0, c1) = (wall_offsets[i] as usize, wall_offsets[i + 1] as usize);
+                for &wk in &wall_cands[c0..c1] {
+                    let wk = usize::from(wk);
+                    let wall = &walls[wk];
                     let h = &mut w.whist[(i - lo) * nw + wk];
                     let (dist, nrm) = wall.distance(pi);
                     let overlap = ri - dist;
@@ -692,7 +792,7 @@ impl Simulation {
                 a.t = add(a.t, ti);
             }
         };
-        if parallel(n) {
+        if par {
             self.pool.install(|| work.par_iter_mut().for_each(body));
         } else {
             work.iter_mut().for_each(body);
@@ -712,6 +812,7 @@ impl Simulation {
     /// second half kick.
     fn finish_forces(&mut self, kick: bool) {
         let n = self.pos.len();
+        let par = self.parallel(n);
         let cl = chunk_len(n);
         let chunks = n.div_ceil(cl);
         let dt = self.cfg.dt_s;
@@ -761,7 +862,7 @@ impl Simulation {
                 w[k] = add(w[k], scale(a[k].t, 0.5 * dt * inv_inertia[i]));
             }
         };
-        if parallel(n) {
+        if par {
             self.pool.install(|| work.par_iter_mut().for_each(body));
         } else {
             work.iter_mut().for_each(body);

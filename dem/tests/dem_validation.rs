@@ -378,3 +378,48 @@ fn poured_frictional_spheres_pack_looser() {
     eprintln!("μ = 0.5 φ {phi:.4}");
     assert!((0.58..=0.62).contains(&phi), "φ = {phi}");
 }
+
+/// A wall at rest is left out of a particle's row of walls while it is
+/// far away (system.rs, `build_wall_candidates`). A sphere dropped from 50
+/// radii above the floor, far beyond that margin, must still land on it
+/// and bounce, and a wall moved onto a resting sphere must push it at the
+/// next step. Without the rows' rebuilds the sphere would fall through
+/// (z < 0) and stay at rest.
+#[test]
+fn walls_far_away_still_catch_particles_and_moved_walls_act_at_once() {
+    let p = no_adhesion(NormalLaw::LinearSpring, 0.5);
+    let mut sim = sim_with(&p, 50.0, [0.0, 0.0, -9.81], open_domain());
+    sim.add_wall(Wall::floor(-5e-4));
+    let a = sim.add_particle([0.0, 0.0, -5e-4 + 51.0 * R], R);
+    let mut lowest = f64::INFINITY;
+    let mut bounced = false;
+    for _ in 0..400_000 {
+        sim.step();
+        let z = sim.positions()[a][2] + 5e-4;
+        lowest = lowest.min(z);
+        if lowest < 1.5 * R && sim.velocities()[a][2] > 0.0 {
+            bounced = true;
+            break;
+        }
+    }
+    assert!(bounced, "never bounced (lowest centre {:.3} R)", lowest / R);
+    assert!(
+        lowest > 0.9 * R,
+        "sank {:.3} R into the floor",
+        1.0 - lowest / R
+    );
+
+    let mut sim = sim_with(&p, 50.0, [0.0; 3], open_domain());
+    let w = sim.add_wall(Wall::floor(-10.0 * R));
+    let b = sim.add_particle([0.0; 3], R);
+    sim.run(10);
+    assert_eq!(sim.velocities()[b], [0.0; 3]);
+    // Move the floor up so that it overlaps the sphere by 1 % of R.
+    sim.wall_mut(w).offset_m = [0.0, 0.0, 9.01 * R];
+    sim.step();
+    assert!(
+        sim.velocities()[b][2] > 0.0,
+        "the moved wall did not push: v = {:?}",
+        sim.velocities()[b]
+    );
+}
