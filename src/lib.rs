@@ -14,6 +14,7 @@ pub mod force;
 pub mod fsutil;
 pub mod http;
 pub mod jobs;
+pub mod liggghts;
 pub mod machine;
 pub mod metrics;
 pub mod monitor;

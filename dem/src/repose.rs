@@ -15,6 +15,7 @@ use super::metrics;
 use super::neighbors::Domain;
 use super::psd::SizeSpec;
 use super::scenario::{self, Numerics, ParamError, Phase, Progress};
+use super::system::Simulation;
 
 /// Parameters of an angle-of-repose run; `Default` is the calibrated
 /// medium powder at CI scale.
@@ -147,16 +148,16 @@ pub fn run_repose(
     let p = params;
     let psd = p.powder.fit();
     let dmax = psd.d_max_um * 1e-6;
-    let (l, w) = (p.platform_um * 1e-6, p.width_um * 1e-6);
+    let l = p.platform_um * 1e-6;
     let (c, h) = (p.column_width_um * 1e-6, p.column_height_um * 1e-6);
     let drop_z = -3.0 * dmax;
-    let domain = Domain {
-        lo: [-0.5 * l - 4.0 * dmax, 0.0, drop_z - dmax],
-        hi: [0.5 * l + 4.0 * dmax, w, h + dmax],
-        periodic: [false, true, false],
-    };
-    let mut sim =
-        scenario::powder_simulation(&p.contact, &p.numerics, &psd, p.density_kg_m3, domain);
+    let mut sim = scenario::powder_simulation(
+        &p.contact,
+        &p.numerics,
+        &psd,
+        p.density_kg_m3,
+        column_domain(p),
+    );
     sim.add_wall(Wall::fixed(Shape::Slab {
         x_min: -0.5 * l,
         x_max: 0.5 * l,
@@ -179,15 +180,7 @@ pub fn run_repose(
         z_max: 2.0 * h,
         corner_m: 0.0,
     }));
-    let mut rng = StdRng::seed_from_u64(p.seed);
-    scenario::fill_box(
-        &mut sim,
-        &mut rng,
-        &psd,
-        [-0.5 * c, 0.0, 0.0],
-        [0.5 * c, w, h],
-        0.3 * c * w * h,
-    );
+    fill_column(&mut sim, p);
     let n = sim.len();
     let dt = sim.dt_s();
     let vl = p.lift_velocity_mm_s * 1e-3;
@@ -248,17 +241,121 @@ pub fn run_repose(
     }
     cull(&mut sim);
     report(&sim, Phase::Relax);
-    let spacing = 0.25 * psd.d50_um() * 1e-6;
-    let (map, ny) = metrics::height_map(
-        sim.positions(),
-        sim.radii(),
-        sim.active(),
-        -0.5 * l,
-        0.5 * l,
-        w,
-        spacing,
-        0.0,
+    let heap = measure_heap(params, sim.positions(), sim.radii(), sim.active());
+    Ok(ReposeResult {
+        params: *params,
+        angle_deg: heap.angle_deg,
+        left_deg: heap.left_deg,
+        right_deg: heap.right_deg,
+        base_angle_deg: heap.base_angle_deg,
+        height_um: heap.height_um,
+        particles: n,
+        particles_on_platform: heap.particles_on_platform,
+        profile: heap.profile,
+        steps: sim.steps(),
+        simulated_s: sim.time_s(),
+        wall_time_s: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The box of the lifted-column scenario: the platform with room beside
+/// it, from below the level where falling particles are removed to a
+/// d_max above the column's fill; periodic across.
+fn column_domain(p: &ReposeParams) -> Domain {
+    let dmax = p.powder.fit().d_max_um * 1e-6;
+    let (l, w, h) = (
+        p.platform_um * 1e-6,
+        p.width_um * 1e-6,
+        p.column_height_um * 1e-6,
     );
+    Domain {
+        lo: [-0.5 * l - 4.0 * dmax, 0.0, -4.0 * dmax],
+        hi: [0.5 * l + 4.0 * dmax, w, h + dmax],
+        periodic: [false, true, false],
+    }
+}
+
+/// Fills the column loosely (30 % solids, random sequential addition)
+/// from the run's seed.
+fn fill_column(sim: &mut Simulation, p: &ReposeParams) {
+    let psd = p.powder.fit();
+    let (w, c, h) = (
+        p.width_um * 1e-6,
+        p.column_width_um * 1e-6,
+        p.column_height_um * 1e-6,
+    );
+    let mut rng = StdRng::seed_from_u64(p.seed);
+    scenario::fill_box(
+        sim,
+        &mut rng,
+        &psd,
+        [-0.5 * c, 0.0, 0.0],
+        [0.5 * c, w, h],
+        0.3 * c * w * h,
+    );
+}
+
+/// The particles (centre in m, radius in m) a run of `params` starts
+/// with, in the order it numbers them: what another code is given to
+/// start from the same column (`recoater dem export`).
+///
+/// # Errors
+/// A [`ParamError`] if the parameters do not validate.
+pub fn column_fill(params: &ReposeParams) -> Result<Vec<([f64; 3], f64)>, ParamError> {
+    params.validate()?;
+    let psd = params.powder.fit();
+    let mut sim = scenario::powder_simulation(
+        &params.contact,
+        &params.numerics,
+        &psd,
+        params.density_kg_m3,
+        column_domain(params),
+    );
+    fill_column(&mut sim, params);
+    Ok(sim
+        .positions()
+        .iter()
+        .copied()
+        .zip(sim.radii().iter().copied())
+        .collect())
+}
+
+/// What is measured on a heap of the lifted-column scenario.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeapMeasure {
+    /// Angle of repose, mean of both flanks, degrees.
+    pub angle_deg: f64,
+    /// Left flank, degrees.
+    pub left_deg: f64,
+    /// Right flank, degrees.
+    pub right_deg: f64,
+    /// Fixed-base angle, degrees.
+    pub base_angle_deg: f64,
+    /// Heap height, µm.
+    pub height_um: f64,
+    /// Particles counted (active ones).
+    pub particles_on_platform: usize,
+    /// Silhouette (x µm, height µm).
+    pub profile: Vec<(f64, f64)>,
+}
+
+/// Measures the heap that particles at `pos` (m) with radii `radius` (m)
+/// form on the platform of `params`: the silhouette from the surface
+/// height map, the angle of a line through each flank and the fixed-base
+/// angle. The scenario calls it on its last state; `recoater dem import`
+/// calls it on another code's particles, so both are measured alike.
+/// `params` is expected to be valid.
+pub fn measure_heap(
+    params: &ReposeParams,
+    pos: &[[f64; 3]],
+    radius: &[f64],
+    active: &[bool],
+) -> HeapMeasure {
+    let psd = params.powder.fit();
+    let dmax = psd.d_max_um * 1e-6;
+    let (l, w) = (params.platform_um * 1e-6, params.width_um * 1e-6);
+    let spacing = 0.25 * psd.d50_um() * 1e-6;
+    let (map, ny) = metrics::height_map(pos, radius, active, -0.5 * l, 0.5 * l, w, spacing, 0.0);
     let nx = map.len() / ny;
     let hx = l / nx as f64;
     let profile: Vec<(f64, f64)> = (0..nx)
@@ -273,19 +370,13 @@ pub fn run_repose(
     let (angle, a_l, a_r) = metrics::heap_angle_deg(&profile, -0.5 * l, 0.5 * l, dmax);
     let base_angle = metrics::fixed_base_angle_deg(&profile, l, dmax);
     let height = profile.iter().map(|q| q.1).fold(0.0f64, f64::max);
-    let on = (0..sim.len()).filter(|&i| sim.active()[i]).count();
-    Ok(ReposeResult {
-        params: *params,
+    HeapMeasure {
         angle_deg: angle,
         left_deg: a_l,
         right_deg: a_r,
         base_angle_deg: base_angle,
         height_um: height * 1e6,
-        particles: n,
-        particles_on_platform: on,
+        particles_on_platform: active.iter().filter(|a| **a).count(),
         profile: profile.iter().map(|(x, z)| (x * 1e6, z * 1e6)).collect(),
-        steps: sim.steps(),
-        simulated_s: sim.time_s(),
-        wall_time_s: start.elapsed().as_secs_f64(),
-    })
+    }
 }

@@ -35,6 +35,14 @@ pub enum DemCmd {
     /// sweep `surface_energy`; writes `calibration.json` and
     /// `calibration.svg` in `--out` (docs/dem.md).
     Calibrate(CalibrateArgs),
+    /// Writes a scenario as a run of another DEM code (LIGGGHTS): its
+    /// input deck, wall meshes and `scenario.json` in `--out`; run it
+    /// there with `liggghts -in in.recoater` (docs/dem.md).
+    Export(ExportArgs),
+    /// Reads a finished run of another DEM code (LIGGGHTS) back: measures
+    /// its last dump with the embedded run's code and writes
+    /// `metrics.json` and `profile.csv` into the run's directory.
+    Import(ImportArgs),
     /// A parameter study: every point of a study file (docs/studies.md),
     /// on this machine or on a Slurm cluster, into `--out`.
     Sweep(SweepArgs),
@@ -64,6 +72,35 @@ pub struct CalibrateArgs {
     /// Output directory (created if missing).
     #[arg(long)]
     pub out: PathBuf,
+}
+
+/// Flags of `recoater dem export`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExportArgs {
+    /// The code to write for.
+    #[arg(long, value_parser = ["liggghts"])]
+    pub engine: String,
+    /// The scenario, with the same flags as its own command.
+    #[command(subcommand)]
+    pub scenario: ExportScenario,
+}
+
+/// The scenarios `recoater dem export` writes.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum ExportScenario {
+    /// The lifted-column angle of repose (`recoater dem repose`).
+    Repose(ReposeArgs),
+}
+
+/// Flags of `recoater dem import`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ImportArgs {
+    /// The code that ran.
+    #[arg(long, value_parser = ["liggghts"])]
+    pub engine: String,
+    /// The run's directory (`recoater dem export … --out DIR`, after the
+    /// run).
+    pub dir: PathBuf,
 }
 
 /// Powder and contact flags shared by both scenarios.
@@ -319,6 +356,41 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
                     E::Write(_) | E::Plot(_) => other(e),
                     _ => bad(e),
                 })
+        }
+        DemCmd::Export(a) => match &a.scenario {
+            ExportScenario::Repose(r) => {
+                use crate::liggghts::LiggghtsError as E;
+                let p = r.settings().params().map_err(bad)?;
+                let x = crate::liggghts::export_repose(&p, &r.common.out).map_err(|e| match e {
+                    E::Unsupported(_) | E::Input { .. } => bad(e),
+                    E::Write(_) => other(e),
+                })?;
+                Ok(format!(
+                    "wrote {} in {}: {} size classes, time step {:.3e} s, {} steps; run it with `liggghts -in {}` there, then `recoater dem import --engine liggghts {}`",
+                    x.files.join(", "),
+                    r.common.out.display(),
+                    x.record.classes.len(),
+                    x.record.dt_s,
+                    x.record.steps,
+                    crate::liggghts::DECK,
+                    r.common.out.display()
+                ))
+            }
+        },
+        DemCmd::Import(a) => {
+            let m = crate::liggghts::import(&a.dir).map_err(bad)?;
+            let json = serde_json::to_vec_pretty(&m).expect("reports serialize");
+            write_atomic(&a.dir.join("metrics.json"), &json)?;
+            write_atomic(&a.dir.join("profile.csv"), &profile_csv(&m.profile))?;
+            Ok(format!(
+                "LIGGGHTS: angle of repose {:.1}° ({:.1}°, {:.1}°), fixed-base {:.1}°, {} of {} particles on the platform",
+                m.angle_deg,
+                m.left_deg,
+                m.right_deg,
+                m.base_angle_deg,
+                m.particles_on_platform,
+                m.particles
+            ))
         }
         DemCmd::Recoat(a) => {
             let p = a.settings().params().map_err(bad)?;
