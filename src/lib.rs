@@ -8,6 +8,7 @@ pub mod blade;
 pub mod calseq;
 pub mod cli;
 pub mod config;
+pub mod crosscheck;
 pub mod dashboard;
 pub mod discrepancy;
 pub mod force;

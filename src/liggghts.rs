@@ -326,12 +326,14 @@ fn contact(
     if cohesive {
         properties += &pair_property("m_kc", "cohesionEnergyDensity", types, k_c);
     }
+    // LIGGGHTS wants the models in this order: normal, tangential,
+    // cohesion, rolling.
     let mut words = String::from("model hooke/stiffness tangential history");
-    if rolling {
-        words += " rolling_friction epsd2";
-    }
     if cohesive {
         words += " cohesion sjkr";
+    }
+    if rolling {
+        words += " rolling_friction epsd2";
     }
     Contact {
         properties,
@@ -606,7 +608,7 @@ pub struct Imported {
     pub particles_on_platform: usize,
     /// Time steps.
     pub steps: u64,
-    /// LIGGGHTS' total wall time, s (0 without a log).
+    /// Time LIGGGHTS spent in its runs, s (0 without a log).
     pub wall_time_s: f64,
     /// The parameters run.
     pub params: ReposeParams,
@@ -672,18 +674,13 @@ pub fn import(dir: &Path) -> Result<Imported, LiggghtsError> {
     })
 }
 
-/// "Total wall time: H:MM:SS" of a LIGGGHTS log, s (0 if absent).
+/// Time LIGGGHTS spent in its runs, s: the sum of its "Loop time of T on
+/// P procs …" lines (0 without a log).
 fn wall_time_s(log: &str) -> f64 {
     log.lines()
-        .rev()
-        .find_map(|l| l.strip_prefix("Total wall time:"))
-        .map(|t| {
-            t.trim()
-                .split(':')
-                .filter_map(|f| f.parse::<f64>().ok())
-                .fold(0.0, |acc, f| acc * 60.0 + f)
-        })
-        .unwrap_or(0.0)
+        .filter_map(|l| l.strip_prefix("Loop time of "))
+        .filter_map(|rest| rest.split_whitespace().next()?.parse::<f64>().ok())
+        .sum()
 }
 
 #[cfg(test)]
@@ -739,7 +736,9 @@ mod tests {
 
     #[test]
     fn wall_time_is_read_from_the_log() {
-        assert_eq!(wall_time_s("x\nTotal wall time: 1:02:03\n"), 3723.0);
+        let log = "Loop time of 5.95 on 1 procs for 55190 steps with 353 atoms\nx\n\
+                   Loop time of 0.5 on 1 procs for 15425 steps with 307 atoms\n";
+        assert_eq!(wall_time_s(log), 6.45);
         assert_eq!(wall_time_s("nothing"), 0.0);
     }
 }

@@ -43,6 +43,11 @@ pub enum DemCmd {
     /// its last dump with the embedded run's code and writes
     /// `metrics.json` and `profile.csv` into the run's directory.
     Import(ImportArgs),
+    /// One scenario on the embedded DEM and on LIGGGHTS, several seeds
+    /// each, from the same starting particles: the metrics side by side
+    /// with their seed scatter and a verdict; writes `crosscheck.json`,
+    /// `crosscheck.csv`, `crosscheck.svg` and each LIGGGHTS run in `--out`.
+    Crosscheck(CrosscheckArgs),
     /// A parameter study: every point of a study file (docs/studies.md),
     /// on this machine or on a Slurm cluster, into `--out`.
     Sweep(SweepArgs),
@@ -90,6 +95,23 @@ pub struct ExportArgs {
 pub enum ExportScenario {
     /// The lifted-column angle of repose (`recoater dem repose`).
     Repose(ReposeArgs),
+}
+
+/// Flags of `recoater dem crosscheck`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CrosscheckArgs {
+    /// The other code.
+    #[arg(long, value_parser = ["liggghts"])]
+    pub engine: String,
+    /// Seeds per code, from `--seed` on (2 to 64).
+    #[arg(long, default_value_t = 4)]
+    pub seeds: u32,
+    /// MPI ranks for LIGGGHTS (1: no mpirun).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub ranks: u32,
+    /// The scenario, with the same flags as its own command.
+    #[command(subcommand)]
+    pub scenario: ExportScenario,
 }
 
 /// Flags of `recoater dem import`.
@@ -375,6 +397,53 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
                     crate::liggghts::DECK,
                     r.common.out.display()
                 ))
+            }
+        },
+        DemCmd::Crosscheck(a) => match &a.scenario {
+            ExportScenario::Repose(r) => {
+                use crate::crosscheck::CrosscheckError as E;
+                let fail = |e: E| match e {
+                    E::Setting(_) => bad(e),
+                    E::Engine(_) | E::Write(_) => other(e),
+                };
+                let p = r.settings().params().map_err(bad)?;
+                if !(2..=64).contains(&a.seeds) {
+                    return Err(bad(format!(
+                        "--seeds {}: must be 2 to 64 (a scatter needs two)",
+                        a.seeds
+                    )));
+                }
+                let out = crate::crosscheck::prepare(&r.common.out).map_err(fail)?;
+                let engine = crate::crosscheck::Engine { ranks: a.ranks };
+                let c = crate::crosscheck::repose(&p, a.seeds, &engine, &out, |row| {
+                    eprintln!(
+                        "seed {}: embedded {:.1}° (fixed-base {:.1}°, {:.1} s), LIGGGHTS {:.1}° (fixed-base {:.1}°, {:.1} s)",
+                        row.seed,
+                        row.embedded.angle_deg,
+                        row.embedded.base_angle_deg,
+                        row.embedded.wall_time_s,
+                        row.liggghts.angle_deg,
+                        row.liggghts.base_angle_deg,
+                        row.liggghts.wall_time_s
+                    );
+                })
+                .map_err(fail)?;
+                Ok(c.metrics
+                    .iter()
+                    .map(|m| {
+                        format!(
+                            "{}: embedded {:.2} ± {:.2}, LIGGGHTS {:.2} ± {:.2}, {}",
+                            m.metric,
+                            m.embedded_mean,
+                            m.embedded_se,
+                            m.liggghts_mean,
+                            m.liggghts_se,
+                            m.verdict
+                        )
+                    })
+                    .chain(std::iter::once(format!("verdict: {}", c.verdict)))
+                    .collect::<Vec<_>>()
+                    .join("\n"))
             }
         },
         DemCmd::Import(a) => {
