@@ -12,10 +12,12 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use dem::{ReposeParams, run_repose};
+use std::collections::BTreeMap;
+
+use dem::{RecoatParams, ReposeParams, run_recoat, run_repose};
 use serde::Serialize;
 
-use crate::liggghts::{self, LiggghtsError};
+use crate::liggghts::{self, Imported, LiggghtsError};
 
 /// What went wrong.
 #[derive(Debug, thiserror::Error)]
@@ -92,30 +94,140 @@ impl Engine {
     }
 }
 
-/// One seed's numbers from one code.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct HeapNumbers {
-    /// Angle of repose (a line through each flank), degrees.
-    pub angle_deg: f64,
-    /// Fixed-base angle, degrees.
-    pub base_angle_deg: f64,
-    /// Heap height, µm.
-    pub height_um: f64,
-    /// Particles left on the platform.
-    pub particles_on_platform: usize,
-    /// Wall time, s.
-    pub wall_time_s: f64,
+/// A scenario both codes run.
+#[derive(Debug, Clone, Copy)]
+pub enum Scenario {
+    /// The lifted-column angle of repose.
+    Repose(ReposeParams),
+    /// Spreading one layer.
+    Recoat(RecoatParams),
 }
 
-/// One seed on both codes.
+impl Scenario {
+    /// The metrics compared, in order.
+    pub fn metrics(&self) -> &'static [&'static str] {
+        match self {
+            Scenario::Repose(_) => &[
+                "angle_deg",
+                "base_angle_deg",
+                "height_um",
+                "particles_on_platform",
+            ],
+            Scenario::Recoat(_) => &[
+                "packing_fraction_mean",
+                "roughness_um",
+                "fx_mean_n_per_m",
+                "fz_mean_n_per_m",
+            ],
+        }
+    }
+
+    fn name(&self) -> &'static str {
+        match self {
+            Scenario::Repose(_) => "repose",
+            Scenario::Recoat(_) => "recoat",
+        }
+    }
+
+    fn seed(&self) -> u64 {
+        match self {
+            Scenario::Repose(p) => p.seed,
+            Scenario::Recoat(p) => p.seed,
+        }
+    }
+
+    fn with_seed(&self, seed: u64) -> Self {
+        match self {
+            Scenario::Repose(p) => Scenario::Repose(ReposeParams { seed, ..*p }),
+            Scenario::Recoat(p) => Scenario::Recoat(RecoatParams { seed, ..*p }),
+        }
+    }
+
+    fn validate(&self) -> Result<(), CrosscheckError> {
+        match self {
+            Scenario::Repose(p) => p.validate(),
+            Scenario::Recoat(p) => p.validate(),
+        }
+        .map_err(|e| CrosscheckError::Setting(e.0))
+    }
+
+    /// The embedded run: the metrics and its wall time.
+    fn run_embedded(&self) -> Result<(Vec<f64>, f64), CrosscheckError> {
+        let bad = |e: dem::ParamError| CrosscheckError::Setting(e.0);
+        Ok(match self {
+            Scenario::Repose(p) => {
+                let r = run_repose(p, |_| {}).map_err(bad)?;
+                (
+                    vec![
+                        r.angle_deg,
+                        r.base_angle_deg,
+                        r.height_um,
+                        r.particles_on_platform as f64,
+                    ],
+                    r.wall_time_s,
+                )
+            }
+            Scenario::Recoat(p) => {
+                let m = run_recoat(p, |_| {}).map_err(bad)?.metrics;
+                (
+                    vec![
+                        m.packing_fraction_mean,
+                        m.roughness_um,
+                        m.fx_mean_n_per_m,
+                        m.fz_mean_n_per_m,
+                    ],
+                    m.wall_time_s,
+                )
+            }
+        })
+    }
+
+    fn export(&self, dir: &Path) -> Result<(), LiggghtsError> {
+        match self {
+            Scenario::Repose(p) => liggghts::export_repose(p, dir),
+            Scenario::Recoat(p) => liggghts::export_recoat(p, dir),
+        }
+        .map(|_| ())
+    }
+}
+
+/// LIGGGHTS' numbers for the metrics of its scenario, and its wall time.
+fn imported_values(m: &Imported) -> (Vec<f64>, f64) {
+    match m {
+        Imported::Repose(h) => (
+            vec![
+                h.angle_deg,
+                h.base_angle_deg,
+                h.height_um,
+                h.particles_on_platform as f64,
+            ],
+            h.wall_time_s,
+        ),
+        Imported::Recoat(l) => (
+            vec![
+                l.packing_fraction_mean,
+                l.roughness_um,
+                l.fx_mean_n_per_m,
+                l.fz_mean_n_per_m,
+            ],
+            l.wall_time_s,
+        ),
+    }
+}
+
+/// One seed on both codes: each metric by name.
 #[derive(Debug, Clone, Serialize)]
 pub struct SeedRow {
     /// The seed.
     pub seed: u64,
-    /// The embedded DEM's heap.
-    pub embedded: HeapNumbers,
-    /// LIGGGHTS' heap.
-    pub liggghts: HeapNumbers,
+    /// The embedded DEM's metrics.
+    pub embedded: BTreeMap<String, f64>,
+    /// LIGGGHTS' metrics.
+    pub liggghts: BTreeMap<String, f64>,
+    /// The embedded run's wall time, s.
+    pub embedded_wall_time_s: f64,
+    /// The time LIGGGHTS spent in its runs, s.
+    pub liggghts_wall_time_s: f64,
 }
 
 /// One metric compared.
@@ -123,7 +235,7 @@ pub struct SeedRow {
 pub struct Comparison {
     /// The metric.
     pub metric: String,
-    /// Embedded DEM: mean and standard error over the seeds.
+    /// Embedded DEM: mean over the seeds.
     pub embedded_mean: f64,
     /// Its standard error.
     pub embedded_se: f64,
@@ -142,10 +254,10 @@ pub struct Comparison {
 /// `crosscheck.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct Crosscheck {
-    /// The scenario (`repose`).
+    /// The scenario (`repose`, `recoat`).
     pub scenario: String,
-    /// Its parameters (the first seed's).
-    pub params: ReposeParams,
+    /// The first seed.
+    pub first_seed: u64,
     /// MPI ranks LIGGGHTS ran on.
     pub ranks: u32,
     /// Each seed.
@@ -163,16 +275,16 @@ fn mean_se(v: &[f64]) -> (f64, f64) {
     (m, (var / n).sqrt())
 }
 
-/// Compares the codes on the lifted-column repose scenario for `seeds`
-/// seeds from `p.seed` on, writing each LIGGGHTS run under
-/// `out/liggghts/seed-N/` and `crosscheck.json`, `crosscheck.csv` and
-/// `crosscheck.svg` in `out`. `progress` hears of each finished seed.
+/// Compares the codes on `scenario` for `seeds` seeds from its own seed
+/// on, writing each LIGGGHTS run under `out/liggghts/seed-N/` and
+/// `crosscheck.json`, `crosscheck.csv` and `crosscheck.svg` in `out`.
+/// `progress` hears of each finished seed.
 ///
 /// # Errors
 /// [`CrosscheckError::Setting`] before anything runs for fewer than two
 /// seeds or parameters that do not validate; the others as they come.
-pub fn repose(
-    p: &ReposeParams,
+pub fn run(
+    scenario: &Scenario,
     seeds: u32,
     engine: &Engine,
     out: &Path,
@@ -183,53 +295,43 @@ pub fn repose(
             "--seeds {seeds}: must be 2 to 64 (a scatter needs two)"
         )));
     }
-    p.validate().map_err(|e| CrosscheckError::Setting(e.0))?;
+    scenario.validate()?;
+    let names = scenario.metrics();
     let mut rows = Vec::new();
     for k in 0..u64::from(seeds) {
-        let q = ReposeParams {
-            seed: p.seed + k,
-            ..*p
-        };
-        let e = run_repose(&q, |_| {}).map_err(|e| CrosscheckError::Setting(e.0))?;
-        let dir = out.join("liggghts").join(format!("seed-{}", q.seed));
-        liggghts::export_repose(&q, &dir).map_err(|e| match e {
+        let q = scenario.with_seed(scenario.seed() + k);
+        let (e, e_wall) = q.run_embedded()?;
+        let dir = out.join("liggghts").join(format!("seed-{}", q.seed()));
+        q.export(&dir).map_err(|e| match e {
             LiggghtsError::Write(m) => CrosscheckError::Write(m),
             other => CrosscheckError::Setting(other.to_string()),
         })?;
         engine.run(&dir)?;
-        let l = liggghts::import(&dir).map_err(|e| CrosscheckError::Engine(e.to_string()))?;
+        let imported =
+            liggghts::import(&dir).map_err(|e| CrosscheckError::Engine(e.to_string()))?;
+        let (l, l_wall) = imported_values(&imported);
+        let named = |v: &[f64]| -> BTreeMap<String, f64> {
+            names
+                .iter()
+                .zip(v)
+                .map(|(n, x)| ((*n).to_string(), *x))
+                .collect()
+        };
         let row = SeedRow {
-            seed: q.seed,
-            embedded: HeapNumbers {
-                angle_deg: e.angle_deg,
-                base_angle_deg: e.base_angle_deg,
-                height_um: e.height_um,
-                particles_on_platform: e.particles_on_platform,
-                wall_time_s: e.wall_time_s,
-            },
-            liggghts: HeapNumbers {
-                angle_deg: l.angle_deg,
-                base_angle_deg: l.base_angle_deg,
-                height_um: l.height_um,
-                particles_on_platform: l.particles_on_platform,
-                wall_time_s: l.wall_time_s,
-            },
+            seed: q.seed(),
+            embedded: named(&e),
+            liggghts: named(&l),
+            embedded_wall_time_s: e_wall,
+            liggghts_wall_time_s: l_wall,
         };
         progress(&row);
         rows.push(row);
     }
-    type Pick = fn(&HeapNumbers) -> f64;
-    let picks: [(&str, Pick); 4] = [
-        ("angle_deg", |h| h.angle_deg),
-        ("base_angle_deg", |h| h.base_angle_deg),
-        ("height_um", |h| h.height_um),
-        ("particles_on_platform", |h| h.particles_on_platform as f64),
-    ];
-    let metrics: Vec<Comparison> = picks
+    let metrics: Vec<Comparison> = names
         .iter()
-        .map(|(name, pick)| {
-            let a: Vec<f64> = rows.iter().map(|r| pick(&r.embedded)).collect();
-            let b: Vec<f64> = rows.iter().map(|r| pick(&r.liggghts)).collect();
+        .map(|name| {
+            let a: Vec<f64> = rows.iter().map(|r| r.embedded[*name]).collect();
+            let b: Vec<f64> = rows.iter().map(|r| r.liggghts[*name]).collect();
             let ((ma, sa), (mb, sb)) = (mean_se(&a), mean_se(&b));
             let combined = (sa * sa + sb * sb).sqrt();
             Comparison {
@@ -254,18 +356,18 @@ pub fn repose(
         "disagree"
     };
     let c = Crosscheck {
-        scenario: "repose".into(),
-        params: *p,
+        scenario: scenario.name().into(),
+        first_seed: scenario.seed(),
         ranks: engine.ranks,
         seeds: rows,
         metrics,
         verdict: verdict.into(),
     };
-    write(&c, out)?;
+    write(&c, names, out)?;
     Ok(c)
 }
 
-fn write(c: &Crosscheck, out: &Path) -> Result<(), CrosscheckError> {
+fn write(c: &Crosscheck, names: &[&str], out: &Path) -> Result<(), CrosscheckError> {
     let put = |name: &str, bytes: &[u8]| {
         crate::fsutil::write_atomic(&out.join(name), bytes)
             .map_err(|e| CrosscheckError::Write(e.to_string()))
@@ -275,106 +377,109 @@ fn write(c: &Crosscheck, out: &Path) -> Result<(), CrosscheckError> {
         &serde_json::to_vec_pretty(c).expect("reports serialize"),
     )?;
     let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record([
-        "seed",
-        "code",
-        "angle_deg",
-        "base_angle_deg",
-        "height_um",
-        "particles_on_platform",
-        "wall_time_s",
-    ])
-    .expect("in memory");
+    let mut header = vec!["seed".to_string(), "code".to_string()];
+    header.extend(names.iter().map(|n| (*n).to_string()));
+    header.push("wall_time_s".into());
+    w.write_record(&header).expect("in memory");
     for r in &c.seeds {
-        for (code, h) in [("embedded", &r.embedded), ("liggghts", &r.liggghts)] {
-            w.write_record([
-                r.seed.to_string(),
-                code.to_string(),
-                format!("{:.3}", h.angle_deg),
-                format!("{:.3}", h.base_angle_deg),
-                format!("{:.2}", h.height_um),
-                h.particles_on_platform.to_string(),
-                format!("{:.2}", h.wall_time_s),
-            ])
-            .expect("in memory");
+        for (code, m, wall) in [
+            ("embedded", &r.embedded, r.embedded_wall_time_s),
+            ("liggghts", &r.liggghts, r.liggghts_wall_time_s),
+        ] {
+            let mut rec = vec![r.seed.to_string(), code.to_string()];
+            rec.extend(names.iter().map(|n| format!("{:.6}", m[*n])));
+            rec.push(format!("{wall:.2}"));
+            w.write_record(&rec).expect("in memory");
         }
     }
     put("crosscheck.csv", &w.into_inner().expect("in memory"))?;
-    put("crosscheck.svg", plot(c)?.as_bytes())
+    put("crosscheck.svg", plot(c, names)?.as_bytes())
 }
 
-/// Each seed's two angles for both codes, with each code's mean ± s.e.
-fn plot(c: &Crosscheck) -> Result<String, CrosscheckError> {
+/// Each metric of each seed on both codes, over the embedded mean (so
+/// that metrics of any unit share an axis), with each code's mean ± s.e.
+fn plot(c: &Crosscheck, names: &[&str]) -> Result<String, CrosscheckError> {
     use plotters::prelude::*;
     crate::plot::register_font().map_err(|e| CrosscheckError::Write(e.to_string()))?;
+    let scale: Vec<f64> = c
+        .metrics
+        .iter()
+        .map(|m| {
+            if m.embedded_mean.abs() > 0.0 {
+                m.embedded_mean.abs()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let value = |r: &SeedRow, code: usize, k: usize| {
+        let m = if code == 0 { &r.embedded } else { &r.liggghts };
+        m[names[k]] / scale[k]
+    };
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    for r in &c.seeds {
+        for k in 0..names.len() {
+            for code in 0..2 {
+                let v = value(r, code, k);
+                lo = lo.min(v);
+                hi = hi.max(v);
+            }
+        }
+    }
+    let pad = 0.1 * (hi - lo).max(0.1);
     let mut svg = String::new();
-    let all = c.seeds.iter().flat_map(|r| {
-        [
-            r.embedded.angle_deg,
-            r.embedded.base_angle_deg,
-            r.liggghts.angle_deg,
-            r.liggghts.base_angle_deg,
-        ]
-    });
-    let (lo, hi) = all.fold((90.0f64, 0.0f64), |a, y| (a.0.min(y), a.1.max(y)));
     {
-        let root = SVGBackend::with_string(&mut svg, (820, 520)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (900, 520)).into_drawing_area();
         let draw = || -> Result<(), Box<dyn std::error::Error>> {
             root.fill(&WHITE)?;
             let mut chart = ChartBuilder::on(&root)
                 .caption(
                     format!(
-                        "Embedded DEM and LIGGGHTS, same columns, {} seeds: {}",
+                        "{}: embedded DEM (blue) and LIGGGHTS (red), same start, {} seeds: {}",
+                        c.scenario,
                         c.seeds.len(),
                         c.verdict
                     ),
-                    ("sans-serif", 18),
+                    ("sans-serif", 17),
                 )
                 .margin(14)
                 .x_label_area_size(44)
                 .y_label_area_size(56)
-                .build_cartesian_2d(-0.5f64..3.5f64, (lo - 5.0).max(0.0)..(hi + 5.0).min(90.0))?;
+                .build_cartesian_2d(-0.5f64..(names.len() as f64 - 0.5), (lo - pad)..(hi + pad))?;
             chart
                 .configure_mesh()
-                .x_labels(4)
+                .x_labels(names.len())
                 .x_label_formatter(&|x| {
-                    match x.round() as i64 {
-                        0 => "flank line, embedded",
-                        1 => "flank line, LIGGGHTS",
-                        2 => "fixed-base, embedded",
-                        3 => "fixed-base, LIGGGHTS",
-                        _ => "",
+                    let k = x.round();
+                    if (x - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < names.len() {
+                        names[k as usize].to_string()
+                    } else {
+                        String::new()
                     }
-                    .to_string()
                 })
-                .y_desc("angle, °")
+                .y_desc("value / embedded mean")
                 .draw()?;
             let colours = [RGBColor(31, 95, 191), RGBColor(209, 73, 91)];
-            for (slot, (metric, code)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
-                let value = |r: &SeedRow| {
-                    let h = if code == 0 { &r.embedded } else { &r.liggghts };
-                    if metric == 0 {
-                        h.angle_deg
-                    } else {
-                        h.base_angle_deg
-                    }
-                };
-                let colour = colours[code];
-                let n = c.seeds.len() as f64;
-                chart.draw_series(c.seeds.iter().enumerate().map(|(k, r)| {
-                    let dx = 0.25 * (k as f64 / (n - 1.0).max(1.0) - 0.5);
-                    Circle::new((slot as f64 + dx, value(r)), 4, colour.filled())
-                }))?;
-                let v: Vec<f64> = c.seeds.iter().map(value).collect();
-                let (m, se) = mean_se(&v);
-                chart.draw_series(std::iter::once(ErrorBar::new_vertical(
-                    slot as f64 + 0.3,
-                    m - se,
-                    m,
-                    m + se,
-                    colour.stroke_width(2),
-                    10,
-                )))?;
+            let n = c.seeds.len() as f64;
+            for k in 0..names.len() {
+                for (code, &colour) in colours.iter().enumerate() {
+                    let base = k as f64 + if code == 0 { -0.2 } else { 0.1 };
+                    chart.draw_series(c.seeds.iter().enumerate().map(|(i, r)| {
+                        let dx = 0.12 * (i as f64 / (n - 1.0).max(1.0));
+                        Circle::new((base + dx, value(r, code, k)), 4, colour.filled())
+                    }))?;
+                    let v: Vec<f64> = c.seeds.iter().map(|r| value(r, code, k)).collect();
+                    let (m, se) = mean_se(&v);
+                    chart.draw_series(std::iter::once(ErrorBar::new_vertical(
+                        base + 0.16,
+                        m - se,
+                        m,
+                        m + se,
+                        colour.stroke_width(2),
+                        10,
+                    )))?;
+                }
             }
             root.present()?;
             Ok(())

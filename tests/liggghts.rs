@@ -115,6 +115,44 @@ fn an_exported_column_runs_in_liggghts_from_the_same_particles_and_is_measured()
     assert!(profile.starts_with("x_um,height_um\n") && profile.lines().count() > 10);
 }
 
+#[test]
+fn an_exported_spreading_run_runs_in_liggghts_and_its_layer_and_blade_force_are_measured() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let d = dir.to_str().unwrap();
+    let o = recoater(&[
+        "dem", "export", "--engine", "liggghts", "recoat", "--seed", "5", "--out", d,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for f in ["blade.stl", "plate.stl", "supply.stl", "particles.data"] {
+        assert!(dir.join(f).is_file(), "{f} missing");
+    }
+    let rec: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("scenario.json")).unwrap()).unwrap();
+    assert_eq!(rec["scenario"], "recoat");
+    let p: dem::RecoatParams = serde_json::from_value(rec["params"].clone()).unwrap();
+    let fill = dem::recoat::heap_fill(&p).unwrap();
+    assert_eq!(rec["particles"].as_u64().unwrap() as usize, fill.len());
+    liggghts(&dir);
+    let o = recoater(&["dem", "import", "--engine", "liggghts", d]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("metrics.json")).unwrap()).unwrap();
+    let phi = m["packing_fraction_mean"].as_f64().unwrap();
+    assert!(phi > 0.05 && phi < 0.7, "{m}");
+    assert!(m["roughness_um"].as_f64().unwrap() > 0.0);
+    // The blade pushed the heap: a force against the travel while it ran.
+    let forces = std::fs::read_to_string(dir.join("forces.csv")).unwrap();
+    assert!(forces.starts_with("t_s,x_mm,fx_n_per_m,fz_n_per_m\n"));
+    let fx: Vec<f64> = forces
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(2).unwrap().parse().unwrap())
+        .collect();
+    assert!(fx.len() > 100, "{} samples", fx.len());
+    assert!(fx.iter().copied().fold(0.0, f64::max) > 0.0);
+}
+
 /// The acceptance comparison at its smallest: the medium powder without
 /// cohesion (friction and rolling resistance on), four seeds on each code
 /// from the same columns. Each metric's means must lie within twice their

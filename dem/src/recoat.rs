@@ -17,6 +17,7 @@ use super::metrics;
 use super::neighbors::Domain;
 use super::psd::SizeSpec;
 use super::scenario::{self, Numerics, ParamError, Phase, Progress, non_negative, positive};
+use super::system::Simulation;
 use super::system::StageTimes;
 
 /// Shape of the blade's tip: a flat vertical front face, a flat bottom.
@@ -273,23 +274,10 @@ pub fn run_recoat(
     let p = params;
     let psd = p.powder.fit();
     let (dmin, dmax) = (psd.d_min_um * 1e-6, psd.d_max_um * 1e-6);
-    let w = p.width_um * 1e-6;
-    let t = p.layer_um * 1e-6;
-    let gap = p.gap() * 1e-6;
-    let thick = p.blade.thickness_um * 1e-6;
-    let window = p.window_mm * 1e-3;
-    let x_w0 = 2.0 * dmax;
-    let x_w1 = x_w0 + window;
-    let x_end = x_w1 + thick + dmax;
-    let solid = p.dose_factor * 0.55 * t * w * x_end;
-    let heap_h = p.heap_height_um * 1e-6;
-    let heap_l = solid / (0.3 * w * heap_h);
-    let x_b0 = -heap_l - 0.5 * dmax;
-    let domain = Domain {
-        lo: [x_b0 - thick - dmax, 0.0, -dmax],
-        hi: [x_end + 1.5 * heap_l + 1e-3, w, t + 1.5 * heap_h + dmax],
-        periodic: [false, true, false],
-    };
+    let g = RecoatGeometry::of(p);
+    let (w, t, gap, thick) = (g.width_m, g.layer_m, g.gap_m, g.blade_thickness_m);
+    let (x_end, heap_h, x_b0) = (g.x_end_m, g.heap_height_m, g.blade_start_m);
+    let domain = g.domain;
     let mut sim =
         scenario::powder_simulation(&p.contact, &p.numerics, &psd, p.density_kg_m3, domain);
     let (mu_p, mur_p) = (p.plate_friction, p.plate_rolling_friction);
@@ -313,15 +301,7 @@ pub fn run_recoat(
     });
     blade.offset_m = [x_b0, 0.0, 0.0];
     let blade_id = sim.add_wall(blade);
-    let mut rng = StdRng::seed_from_u64(p.seed);
-    scenario::fill_box(
-        &mut sim,
-        &mut rng,
-        &psd,
-        [x_b0 + 0.02 * dmax, 0.0, t],
-        [-0.02 * dmax, w, t + heap_h],
-        solid,
-    );
+    fill_heap(&mut sim, p, &g);
     let dt = sim.dt_s();
     let v = p.velocity_mm_s * 1e-3;
     let settle_steps = (p.settle_ms * 1e-3 / dt).ceil() as u64;
@@ -377,37 +357,196 @@ pub fn run_recoat(
     }
     report(&sim, Phase::Relax);
 
-    let bin = p.bin_um.map_or(dmax, |b| b * 1e-6);
-    let nb = ((window / bin).floor() as usize).max(1);
-    let bins = metrics::packing_bins(
-        sim.positions(),
-        sim.radii(),
-        sim.active(),
-        x_w0,
-        bin,
-        nb,
-        0.0,
-        gap,
-        w,
+    let layer = measure_layer(p, sim.positions(), sim.radii(), sim.active(), &series);
+    let metrics = RecoatMetrics {
+        packing_fraction_mean: layer.packing_fraction_mean,
+        packing_fraction_std: layer.packing_fraction_std,
+        roughness_um: layer.roughness_um,
+        mean_height_um: layer.mean_height_um,
+        coverage: layer.coverage,
+        fx_mean_n_per_m: layer.fx_mean_n_per_m,
+        fx_rms_n_per_m: layer.fx_rms_n_per_m,
+        fz_mean_n_per_m: layer.fz_mean_n_per_m,
+        fz_rms_n_per_m: layer.fz_rms_n_per_m,
+        particles: sim.len(),
+        particles_in_layer: layer.particles_in_layer,
+        d_min_um: dmin * 1e6,
+        d_max_um: dmax * 1e6,
+        dt_s: dt,
+        steps: sim.steps(),
+        simulated_s: sim.time_s(),
+        wall_time_s: wall_start.elapsed().as_secs_f64(),
+        stage_times: sim.stage_times(),
+    };
+    Ok(RecoatResult {
+        params: *params,
+        metrics,
+        packing_bins: layer.packing_bins,
+        series,
+    })
+}
+
+/// Where things are in a spreading run: the measured window, the blade's
+/// path, the heap and the box. Lengths in m; x from the start of the build
+/// plate, z from the plate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RecoatGeometry {
+    /// Periodic width.
+    pub width_m: f64,
+    /// Layer thickness: the supply floor's height above the plate.
+    pub layer_m: f64,
+    /// Blade tip above the plate.
+    pub gap_m: f64,
+    /// Blade thickness.
+    pub blade_thickness_m: f64,
+    /// Start of the measured window.
+    pub window_start_m: f64,
+    /// End of the measured window.
+    pub window_end_m: f64,
+    /// Where the blade's front face stops.
+    pub x_end_m: f64,
+    /// Where the blade's front face starts (behind the heap).
+    pub blade_start_m: f64,
+    /// Height of the loose heap block.
+    pub heap_height_m: f64,
+    /// Solid volume of powder in the heap.
+    pub solid_m3: f64,
+    /// The simulation box.
+    pub domain: Domain,
+}
+
+impl RecoatGeometry {
+    /// The geometry of `p` (expected valid).
+    pub fn of(p: &RecoatParams) -> Self {
+        let dmax = p.powder.fit().d_max_um * 1e-6;
+        let w = p.width_um * 1e-6;
+        let t = p.layer_um * 1e-6;
+        let thick = p.blade.thickness_um * 1e-6;
+        let x_w0 = 2.0 * dmax;
+        let x_w1 = x_w0 + p.window_mm * 1e-3;
+        let x_end = x_w1 + thick + dmax;
+        let solid = p.dose_factor * 0.55 * t * w * x_end;
+        let heap_h = p.heap_height_um * 1e-6;
+        let heap_l = solid / (0.3 * w * heap_h);
+        let x_b0 = -heap_l - 0.5 * dmax;
+        Self {
+            width_m: w,
+            layer_m: t,
+            gap_m: p.gap() * 1e-6,
+            blade_thickness_m: thick,
+            window_start_m: x_w0,
+            window_end_m: x_w1,
+            x_end_m: x_end,
+            blade_start_m: x_b0,
+            heap_height_m: heap_h,
+            solid_m3: solid,
+            domain: Domain {
+                lo: [x_b0 - thick - dmax, 0.0, -dmax],
+                hi: [x_end + 1.5 * heap_l + 1e-3, w, t + 1.5 * heap_h + dmax],
+                periodic: [false, true, false],
+            },
+        }
+    }
+}
+
+/// Pours the loose heap block on the supply floor in front of the blade
+/// from the run's seed.
+fn fill_heap(sim: &mut Simulation, p: &RecoatParams, g: &RecoatGeometry) {
+    let psd = p.powder.fit();
+    let dmax = psd.d_max_um * 1e-6;
+    let mut rng = StdRng::seed_from_u64(p.seed);
+    scenario::fill_box(
+        sim,
+        &mut rng,
+        &psd,
+        [g.blade_start_m + 0.02 * dmax, 0.0, g.layer_m],
+        [-0.02 * dmax, g.width_m, g.layer_m + g.heap_height_m],
+        g.solid_m3,
     );
-    let (phi, phi_std) = metrics::mean_std(&bins);
-    let spacing = 0.1 * psd.d50_um() * 1e-6;
-    let (hmap, _) = metrics::height_map(
-        sim.positions(),
-        sim.radii(),
-        sim.active(),
-        x_w0,
-        x_w1,
-        w,
-        spacing,
-        0.0,
+}
+
+/// The particles (centre m, radius m) a spreading run of `params` starts
+/// with, in its order: what another code is given to start from the same
+/// heap (`recoater dem export`).
+///
+/// # Errors
+/// A [`ParamError`] if the parameters do not validate.
+pub fn heap_fill(params: &RecoatParams) -> Result<Vec<([f64; 3], f64)>, ParamError> {
+    params.validate()?;
+    let psd = params.powder.fit();
+    let g = RecoatGeometry::of(params);
+    let mut sim = scenario::powder_simulation(
+        &params.contact,
+        &params.numerics,
+        &psd,
+        params.density_kg_m3,
+        g.domain,
     );
-    let (h_mean, h_std) = metrics::mean_std(&hmap);
-    let coverage = hmap.iter().filter(|h| **h > 0.0).count() as f64 / hmap.len() as f64;
-    let in_layer = sim
+    fill_heap(&mut sim, params, &g);
+    Ok(sim
         .positions()
         .iter()
-        .zip(sim.active())
+        .copied()
+        .zip(sim.radii().iter().copied())
+        .collect())
+}
+
+/// What is measured on a spread layer and its blade force series.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LayerMeasure {
+    /// Packing fraction of each volume along the window.
+    pub packing_bins: Vec<f64>,
+    /// Their mean.
+    pub packing_fraction_mean: f64,
+    /// Their standard deviation.
+    pub packing_fraction_std: f64,
+    /// Surface height map's standard deviation, µm.
+    pub roughness_um: f64,
+    /// Mean surface height, µm.
+    pub mean_height_um: f64,
+    /// Share of the map covered by powder.
+    pub coverage: f64,
+    /// Particles centred in the window below the gap.
+    pub particles_in_layer: usize,
+    /// Mean shear force per width over the window, N/m.
+    pub fx_mean_n_per_m: f64,
+    /// RMS shear force per width, N/m.
+    pub fx_rms_n_per_m: f64,
+    /// Mean normal force per width, N/m.
+    pub fz_mean_n_per_m: f64,
+    /// RMS normal force per width, N/m.
+    pub fz_rms_n_per_m: f64,
+}
+
+/// Measures the layer that particles at `pos` (m) with radii `radius` (m)
+/// left on the plate, and the blade force `series`, as a spreading run of
+/// `params` does at its end. `recoater dem import` calls it on another
+/// code's particles and forces.
+pub fn measure_layer(
+    params: &RecoatParams,
+    pos: &[[f64; 3]],
+    radius: &[f64],
+    active: &[bool],
+    series: &[ForceSample],
+) -> LayerMeasure {
+    let p = params;
+    let psd = p.powder.fit();
+    let dmax = psd.d_max_um * 1e-6;
+    let g = RecoatGeometry::of(p);
+    let (w, gap) = (g.width_m, g.gap_m);
+    let (x_w0, x_w1, x_end) = (g.window_start_m, g.window_end_m, g.x_end_m);
+    let window = p.window_mm * 1e-3;
+    let bin = p.bin_um.map_or(dmax, |b| b * 1e-6);
+    let nb = ((window / bin).floor() as usize).max(1);
+    let bins = metrics::packing_bins(pos, radius, active, x_w0, bin, nb, 0.0, gap, w);
+    let (phi, phi_std) = metrics::mean_std(&bins);
+    let spacing = 0.1 * psd.d50_um() * 1e-6;
+    let (hmap, _) = metrics::height_map(pos, radius, active, x_w0, x_w1, w, spacing, 0.0);
+    let (h_mean, h_std) = metrics::mean_std(&hmap);
+    let coverage = hmap.iter().filter(|h| **h > 0.0).count() as f64 / hmap.len() as f64;
+    let in_layer = pos
+        .iter()
+        .zip(active)
         .filter(|(q, a)| **a && q[0] >= x_w0 && q[0] < x_w1 && q[2] < gap)
         .count();
     let steady: Vec<&ForceSample> = series
@@ -425,30 +564,17 @@ pub fn run_recoat(
     };
     let (fx_mean, fx_rms) = stat(|f| f.fx_n_per_m);
     let (fz_mean, fz_rms) = stat(|f| f.fz_n_per_m);
-    let metrics = RecoatMetrics {
+    LayerMeasure {
+        packing_bins: bins,
         packing_fraction_mean: phi,
         packing_fraction_std: phi_std,
         roughness_um: h_std * 1e6,
         mean_height_um: h_mean * 1e6,
         coverage,
+        particles_in_layer: in_layer,
         fx_mean_n_per_m: fx_mean,
         fx_rms_n_per_m: fx_rms,
         fz_mean_n_per_m: fz_mean,
         fz_rms_n_per_m: fz_rms,
-        particles: sim.len(),
-        particles_in_layer: in_layer,
-        d_min_um: dmin * 1e6,
-        d_max_um: dmax * 1e6,
-        dt_s: dt,
-        steps: sim.steps(),
-        simulated_s: sim.time_s(),
-        wall_time_s: wall_start.elapsed().as_secs_f64(),
-        stage_times: sim.stage_times(),
-    };
-    Ok(RecoatResult {
-        params: *params,
-        metrics,
-        packing_bins: bins,
-        series,
-    })
+    }
 }

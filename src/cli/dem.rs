@@ -95,6 +95,27 @@ pub struct ExportArgs {
 pub enum ExportScenario {
     /// The lifted-column angle of repose (`recoater dem repose`).
     Repose(ReposeArgs),
+    /// Spreading one layer (`recoater dem recoat`).
+    Recoat(RecoatArgs),
+}
+
+impl ExportScenario {
+    /// The output directory flag.
+    fn out(&self) -> &Path {
+        match self {
+            ExportScenario::Repose(r) => &r.common.out,
+            ExportScenario::Recoat(r) => &r.common.out,
+        }
+    }
+
+    /// The scenario, checked.
+    fn scenario(&self) -> Result<crate::crosscheck::Scenario, Failure> {
+        use crate::crosscheck::Scenario;
+        Ok(match self {
+            ExportScenario::Repose(r) => Scenario::Repose(r.settings().params().map_err(bad)?),
+            ExportScenario::Recoat(r) => Scenario::Recoat(r.settings().params().map_err(bad)?),
+        })
+    }
 }
 
 /// Flags of `recoater dem crosscheck`.
@@ -299,10 +320,15 @@ fn create_dir(dir: &Path) -> Result<(), Failure> {
 
 /// The blade force series as `t_s,x_mm,fx_n_per_m,fz_n_per_m`.
 pub fn forces_csv(r: &RecoatResult) -> Vec<u8> {
+    series_csv(&r.series)
+}
+
+/// A blade force series as `t_s,x_mm,fx_n_per_m,fz_n_per_m`.
+fn series_csv(series: &[dem::ForceSample]) -> Vec<u8> {
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record(["t_s", "x_mm", "fx_n_per_m", "fz_n_per_m"])
         .expect("in memory");
-    for f in &r.series {
+    for f in series {
         w.serialize((f.t_s, f.x_mm, f.fx_n_per_m, f.fz_n_per_m))
             .expect("in memory");
     }
@@ -379,88 +405,111 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
                     _ => bad(e),
                 })
         }
-        DemCmd::Export(a) => match &a.scenario {
-            ExportScenario::Repose(r) => {
-                use crate::liggghts::LiggghtsError as E;
-                let p = r.settings().params().map_err(bad)?;
-                let x = crate::liggghts::export_repose(&p, &r.common.out).map_err(|e| match e {
-                    E::Unsupported(_) | E::Input { .. } => bad(e),
-                    E::Write(_) => other(e),
-                })?;
+        DemCmd::Export(a) => {
+            use crate::crosscheck::Scenario;
+            use crate::liggghts::LiggghtsError as E;
+            let out = a.scenario.out();
+            let x = match a.scenario.scenario()? {
+                Scenario::Repose(p) => crate::liggghts::export_repose(&p, out),
+                Scenario::Recoat(p) => crate::liggghts::export_recoat(&p, out),
+            }
+            .map_err(|e| match e {
+                E::Unsupported(_) | E::Input { .. } => bad(e),
+                E::Write(_) => other(e),
+            })?;
+            Ok(format!(
+                "wrote {} in {}: {} size classes, time step {:.3e} s, {} steps; run it with `liggghts -in {} -screen screen.txt` there, then `recoater dem import --engine liggghts {}`",
+                x.files.join(", "),
+                out.display(),
+                x.record.classes.len(),
+                x.record.dt_s,
+                x.record.steps,
+                crate::liggghts::DECK,
+                out.display()
+            ))
+        }
+        DemCmd::Crosscheck(a) => {
+            use crate::crosscheck::CrosscheckError as E;
+            let fail = |e: E| match e {
+                E::Setting(_) => bad(e),
+                E::Engine(_) | E::Write(_) => other(e),
+            };
+            let scenario = a.scenario.scenario()?;
+            if !(2..=64).contains(&a.seeds) {
+                return Err(bad(format!(
+                    "--seeds {}: must be 2 to 64 (a scatter needs two)",
+                    a.seeds
+                )));
+            }
+            let out = crate::crosscheck::prepare(a.scenario.out()).map_err(fail)?;
+            let engine = crate::crosscheck::Engine { ranks: a.ranks };
+            let c = crate::crosscheck::run(&scenario, a.seeds, &engine, &out, |row| {
+                let show = |m: &std::collections::BTreeMap<String, f64>| {
+                    scenario
+                        .metrics()
+                        .iter()
+                        .map(|n| format!("{n} {:.4}", m[*n]))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                };
+                eprintln!(
+                    "seed {}: embedded {} ({:.1} s); LIGGGHTS {} ({:.1} s)",
+                    row.seed,
+                    show(&row.embedded),
+                    row.embedded_wall_time_s,
+                    show(&row.liggghts),
+                    row.liggghts_wall_time_s
+                );
+            })
+            .map_err(fail)?;
+            Ok(c.metrics
+                .iter()
+                .map(|m| {
+                    format!(
+                        "{}: embedded {:.4} ± {:.4}, LIGGGHTS {:.4} ± {:.4}, {}",
+                        m.metric,
+                        m.embedded_mean,
+                        m.embedded_se,
+                        m.liggghts_mean,
+                        m.liggghts_se,
+                        m.verdict
+                    )
+                })
+                .chain(std::iter::once(format!("verdict: {}", c.verdict)))
+                .collect::<Vec<_>>()
+                .join("\n"))
+        }
+        DemCmd::Import(a) => match crate::liggghts::import(&a.dir).map_err(bad)? {
+            crate::liggghts::Imported::Repose(m) => {
+                let json = serde_json::to_vec_pretty(&m).expect("reports serialize");
+                write_atomic(&a.dir.join("metrics.json"), &json)?;
+                write_atomic(&a.dir.join("profile.csv"), &profile_csv(&m.profile))?;
                 Ok(format!(
-                    "wrote {} in {}: {} size classes, time step {:.3e} s, {} steps; run it with `liggghts -in {}` there, then `recoater dem import --engine liggghts {}`",
-                    x.files.join(", "),
-                    r.common.out.display(),
-                    x.record.classes.len(),
-                    x.record.dt_s,
-                    x.record.steps,
-                    crate::liggghts::DECK,
-                    r.common.out.display()
+                    "LIGGGHTS: angle of repose {:.1}° ({:.1}°, {:.1}°), fixed-base {:.1}°, {} of {} particles on the platform",
+                    m.angle_deg,
+                    m.left_deg,
+                    m.right_deg,
+                    m.base_angle_deg,
+                    m.particles_on_platform,
+                    m.particles
+                ))
+            }
+            crate::liggghts::Imported::Recoat(m) => {
+                let json = serde_json::to_vec_pretty(&m).expect("reports serialize");
+                write_atomic(&a.dir.join("metrics.json"), &json)?;
+                write_atomic(&a.dir.join("forces.csv"), &series_csv(&m.series))?;
+                Ok(format!(
+                    "LIGGGHTS: packing fraction {:.3} ± {:.3}, roughness {:.1} µm, Fx {:.3} N/m (RMS {:.3}), Fz {:.3} N/m; {} particles",
+                    m.packing_fraction_mean,
+                    m.packing_fraction_std,
+                    m.roughness_um,
+                    m.fx_mean_n_per_m,
+                    m.fx_rms_n_per_m,
+                    m.fz_mean_n_per_m,
+                    m.particles
                 ))
             }
         },
-        DemCmd::Crosscheck(a) => match &a.scenario {
-            ExportScenario::Repose(r) => {
-                use crate::crosscheck::CrosscheckError as E;
-                let fail = |e: E| match e {
-                    E::Setting(_) => bad(e),
-                    E::Engine(_) | E::Write(_) => other(e),
-                };
-                let p = r.settings().params().map_err(bad)?;
-                if !(2..=64).contains(&a.seeds) {
-                    return Err(bad(format!(
-                        "--seeds {}: must be 2 to 64 (a scatter needs two)",
-                        a.seeds
-                    )));
-                }
-                let out = crate::crosscheck::prepare(&r.common.out).map_err(fail)?;
-                let engine = crate::crosscheck::Engine { ranks: a.ranks };
-                let c = crate::crosscheck::repose(&p, a.seeds, &engine, &out, |row| {
-                    eprintln!(
-                        "seed {}: embedded {:.1}° (fixed-base {:.1}°, {:.1} s), LIGGGHTS {:.1}° (fixed-base {:.1}°, {:.1} s)",
-                        row.seed,
-                        row.embedded.angle_deg,
-                        row.embedded.base_angle_deg,
-                        row.embedded.wall_time_s,
-                        row.liggghts.angle_deg,
-                        row.liggghts.base_angle_deg,
-                        row.liggghts.wall_time_s
-                    );
-                })
-                .map_err(fail)?;
-                Ok(c.metrics
-                    .iter()
-                    .map(|m| {
-                        format!(
-                            "{}: embedded {:.2} ± {:.2}, LIGGGHTS {:.2} ± {:.2}, {}",
-                            m.metric,
-                            m.embedded_mean,
-                            m.embedded_se,
-                            m.liggghts_mean,
-                            m.liggghts_se,
-                            m.verdict
-                        )
-                    })
-                    .chain(std::iter::once(format!("verdict: {}", c.verdict)))
-                    .collect::<Vec<_>>()
-                    .join("\n"))
-            }
-        },
-        DemCmd::Import(a) => {
-            let m = crate::liggghts::import(&a.dir).map_err(bad)?;
-            let json = serde_json::to_vec_pretty(&m).expect("reports serialize");
-            write_atomic(&a.dir.join("metrics.json"), &json)?;
-            write_atomic(&a.dir.join("profile.csv"), &profile_csv(&m.profile))?;
-            Ok(format!(
-                "LIGGGHTS: angle of repose {:.1}° ({:.1}°, {:.1}°), fixed-base {:.1}°, {} of {} particles on the platform",
-                m.angle_deg,
-                m.left_deg,
-                m.right_deg,
-                m.base_angle_deg,
-                m.particles_on_platform,
-                m.particles
-            ))
-        }
         DemCmd::Recoat(a) => {
             let p = a.settings().params().map_err(bad)?;
             let mut line = ProgressLine::new();
