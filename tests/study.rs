@@ -163,6 +163,75 @@ fn a_study_on_slurm_matches_the_local_executor() {
     assert!(!text(&o).contains("slurm: job "), "{}", text(&o));
 }
 
+/// A LIGGGHTS study (`engine = "liggghts"`, 2 MPI ranks per task) on the
+/// Slurm cluster: each array task asks for the ranks, exports its point,
+/// runs `mpirun -np 2 liggghts` inside its allocation and imports the dump;
+/// the results equal a local run's (LIGGGHTS is deterministic for a rank
+/// count), feed the same summary and plot, and respond to the parameter
+/// (more rolling resistance, a steeper heap).
+#[test]
+fn a_liggghts_study_on_slurm_with_two_ranks_matches_the_local_executor() {
+    if !slurm_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let body = r#"
+name = "liggghts repose"
+scenario = "repose"
+engine = "liggghts"
+seeds = 1
+metrics = ["angle_deg", "base_angle_deg", "particles_on_platform"]
+
+[fixed]
+powder = "45-106"
+column_height_um = 500
+surface_energy = 0.0
+
+[sweep]
+rolling = [0.05, 0.2]
+
+[slurm]
+cpus = 1
+tasks = 2
+memory_mb = 500
+time_limit = "00:10:00"
+poll_s = 0.5
+
+[[plot]]
+file = "angle.svg"
+x = "rolling"
+metrics = ["angle_deg"]
+"#;
+    let study = write(dir.path(), "lig.toml", body);
+    let local = dir.path().join("local");
+    let o = sweep(&study, &local, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let on_slurm = dir.path().join("slurm");
+    let o = sweep(&study, &on_slurm, &["--executor", "slurm"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let script = std::fs::read_to_string(on_slurm.join("slurm/study.sbatch")).unwrap();
+    assert!(script.contains("#SBATCH --ntasks=2"), "{script}");
+    for task in 0..2 {
+        let run = on_slurm.join(format!("liggghts/task-{task:06}"));
+        let log = std::fs::read_to_string(run.join("log.liggghts")).unwrap();
+        assert!(
+            log.contains("on 2 procs"),
+            "task {task} did not run on 2 ranks"
+        );
+    }
+    let (a, b) = (results(&local), results(&on_slurm));
+    assert_eq!(a.len(), 2);
+    assert_eq!(a, b, "local and Slurm results differ");
+    let angle = |r: &str| r.split(',').nth(4).unwrap().parse::<f64>().unwrap();
+    assert!(angle(&a[1]) > angle(&a[0]), "{a:?}");
+    for d in [&local, &on_slurm] {
+        let svg = std::fs::read_to_string(d.join("angle.svg")).unwrap();
+        assert!(svg.contains("<svg"), "plot");
+        let summary = std::fs::read_to_string(d.join("summary.csv")).unwrap();
+        assert!(summary.lines().count() == 3, "{summary}");
+    }
+}
+
 /// Ctrl-C during a local study ends it with nothing half-written; the
 /// rerun runs only the unfinished tasks and leaves the finished results
 /// untouched; a changed study file is refused for that directory.
@@ -336,6 +405,32 @@ fn bad_study_files_are_refused_before_anything_runs() {
             "{to}: {t}"
         );
         assert!(!out.exists(), "{to}: wrote {}", out.display());
+    }
+    // LIGGGHTS runs what `recoater dem export` writes, and needs a rank.
+    for (i, (body, expect)) in [
+        (
+            "name = \"f\"\nscenario = \"funnel\"\nengine = \"liggghts\"\nmetrics = [\"angle_deg\"]\n[sweep]\nsurface_energy = [0.5, 1.0]\n",
+            "not funnel",
+        ),
+        (
+            &SIX.replace("seeds = 1", "seeds = 1\nengine = \"liggghts\"")
+                .replace("poll_s = 0.5", "poll_s = 0.5\ntasks = 0"),
+            "slurm.tasks",
+        ),
+        (
+            &SIX.replace("seeds = 1", "seeds = 1\nengine = \"lammps\""),
+            "engine",
+        ),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let study = write(dir.path(), &format!("engine{i}.toml"), body);
+        let out = dir.path().join(format!("engine{i}"));
+        let o = sweep(&study, &out, &[]);
+        assert_eq!(o.status.code(), Some(2), "{body}: {}", text(&o));
+        assert!(text(&o).contains(expect), "{body}: {}", text(&o));
+        assert!(!out.exists());
     }
     let funnel = write(
         dir.path(),

@@ -65,6 +65,15 @@ pub enum CheckError {
     /// `threads = 0`.
     #[error("threads must be at least 1")]
     NoThreads,
+    /// `[slurm] tasks = 0`.
+    #[error("slurm.tasks (MPI ranks) must be at least 1")]
+    NoRanks,
+    /// A scenario the engine cannot run.
+    #[error(
+        "engine = \"liggghts\" runs the repose and recoat scenarios (recoater dem export), not {}",
+        .0.name()
+    )]
+    EngineScenario(ScenarioKind),
     /// `metrics = []`.
     #[error("metrics: name at least one")]
     NoMetrics,

@@ -38,7 +38,11 @@ pub fn run(
     jobs: Option<usize>,
 ) -> Result<Option<String>, StudyError> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let jobs = jobs.unwrap_or(cores / study.threads).max(1);
+    let per_task = match study.engine {
+        super::StudyEngine::Embedded => study.threads,
+        super::StudyEngine::Liggghts => study.slurm.tasks as usize,
+    };
+    let jobs = jobs.unwrap_or(cores / per_task.max(1)).max(1);
     let exe = std::env::current_exe().map_err(|source| StudyError::Binary {
         context: "cannot find the recoater binary",
         source,

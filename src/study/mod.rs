@@ -65,6 +65,9 @@ pub struct SlurmSpec {
     pub account: Option<String>,
     /// Seconds between two looks at the queue.
     pub poll_s: f64,
+    /// MPI ranks per task (`--ntasks`) of a LIGGGHTS study; locally,
+    /// `mpirun -np` this many.
+    pub tasks: u32,
 }
 
 impl Default for SlurmSpec {
@@ -76,6 +79,7 @@ impl Default for SlurmSpec {
             partition: None,
             account: None,
             poll_s: 2.0,
+            tasks: 1,
         }
     }
 }
@@ -98,6 +102,17 @@ pub struct PlotSpec {
     pub title: String,
 }
 
+/// The DEM code of a study.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StudyEngine {
+    /// The embedded model (`dem`).
+    #[default]
+    Embedded,
+    /// LIGGGHTS 3.8, as a subprocess on `slurm.tasks` MPI ranks.
+    Liggghts,
+}
+
 /// A study file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -114,6 +129,11 @@ pub struct Study {
     /// DEM threads per task.
     #[serde(default = "one_usize")]
     pub threads: usize,
+    /// Which DEM code runs the tasks: the embedded one, or LIGGGHTS
+    /// (`recoater dem export` per task, `mpirun -np slurm.tasks liggghts`,
+    /// `recoater dem import`).
+    #[serde(default)]
+    pub engine: StudyEngine,
     /// Parameters every task shares: flags of `recoater dem recoat|repose`
     /// with `_` for `-` (`velocity_mm_s = 10`).
     #[serde(default)]
@@ -262,6 +282,14 @@ impl Study {
         if self.sweep.is_empty() {
             return Err(CheckError::NoSweep);
         }
+        if self.engine == StudyEngine::Liggghts {
+            if self.slurm.tasks == 0 {
+                return Err(CheckError::NoRanks);
+            }
+            if !matches!(self.scenario, ScenarioKind::Repose | ScenarioKind::Recoat) {
+                return Err(CheckError::EngineScenario(self.scenario));
+            }
+        }
         if let Some(key) = self
             .fixed
             .keys()
@@ -336,15 +364,20 @@ impl Study {
     }
 
     /// Content hash of what decides the results: scenario, seeds, metrics,
-    /// fixed and swept parameters (not the name, resources or plots).
+    /// fixed and swept parameters, and for LIGGGHTS the engine and its MPI
+    /// ranks (not the name, other resources or plots).
     pub fn hash(&self) -> String {
-        let key = serde_json::json!({
+        let mut key = serde_json::json!({
             "scenario": self.scenario,
             "seeds": self.seeds,
             "metrics": self.metrics,
             "fixed": self.fixed,
             "sweep": self.sweep,
         });
+        if self.engine == StudyEngine::Liggghts {
+            key["engine"] = serde_json::json!("liggghts");
+            key["ranks"] = serde_json::json!(self.slurm.tasks);
+        }
         let d = Sha256::digest(key.to_string().as_bytes());
         d.iter().take(8).map(|b| format!("{b:02x}")).collect()
     }

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use serde_json::Value;
 
 use super::collect::collect;
-use super::{Study, StudyError, Task, TaskResult, describe, local, slurm};
+use super::{CheckError, Study, StudyEngine, StudyError, Task, TaskResult, describe, local, slurm};
 use crate::fsutil::write_atomic;
 
 /// Where a study's tasks run.
@@ -196,7 +196,7 @@ pub fn task(dir: &Path, number: usize) -> Result<String, StudyError> {
     })?;
     let hash = study.hash();
     let start = std::time::Instant::now();
-    let outcome = scenario_metrics(&study, t);
+    let outcome = scenario_metrics(&study, dir, t);
     let mut r = TaskResult {
         task: t.id,
         point: t.point,
@@ -234,14 +234,23 @@ pub fn task(dir: &Path, number: usize) -> Result<String, StudyError> {
 /// Runs a task's scenario and returns its scalar metrics by name (what
 /// `metrics.json` holds beside the parameters, the packing profile and the
 /// stage times), or the error to record for it.
-fn scenario_metrics(study: &Study, t: &Task) -> Result<serde_json::Map<String, Value>, String> {
+fn scenario_metrics(
+    study: &Study,
+    dir: &Path,
+    t: &Task,
+) -> Result<serde_json::Map<String, Value>, String> {
     let scenario = study
         .settings(t)
         .map_err(|e| e.to_string())?
         .scenario()
         .map_err(|e| e.to_string())?;
-    let outcome = scenario.run(|_| {}).map_err(|e| e.0)?;
-    let value = serde_json::to_value(outcome.report()).expect("reports serialize");
+    let value = match study.engine {
+        StudyEngine::Embedded => {
+            let outcome = scenario.run(|_| {}).map_err(|e| e.0)?;
+            serde_json::to_value(outcome.report()).expect("reports serialize")
+        }
+        StudyEngine::Liggghts => liggghts_metrics(study, dir, t, &scenario)?,
+    };
     let Value::Object(mut map) = value else {
         unreachable!("reports are objects")
     };
@@ -249,4 +258,35 @@ fn scenario_metrics(study: &Study, t: &Task) -> Result<serde_json::Map<String, V
         map.remove(k);
     }
     Ok(map)
+}
+
+/// A task on LIGGGHTS: the scenario exported to `DIR/liggghts/task-N/`,
+/// run there on the study's MPI ranks, and its dump measured by the
+/// embedded run's code; the same report fields as an embedded task.
+fn liggghts_metrics(
+    study: &Study,
+    dir: &Path,
+    t: &Task,
+    scenario: &dem::Scenario,
+) -> Result<Value, String> {
+    use crate::liggghts::{self, Imported};
+    let run = dir.join("liggghts").join(format!("task-{:06}", t.id));
+    match scenario {
+        dem::Scenario::Repose(p) => liggghts::export_repose(p, &run),
+        dem::Scenario::Recoat(p) => liggghts::export_recoat(p, &run),
+        dem::Scenario::Funnel(_) => {
+            return Err(CheckError::EngineScenario(study.scenario).to_string());
+        }
+    }
+    .map_err(|e| e.to_string())?;
+    crate::crosscheck::Engine {
+        ranks: study.slurm.tasks,
+    }
+    .run(&run)
+    .map_err(|e| e.to_string())?;
+    Ok(match liggghts::import(&run).map_err(|e| e.to_string())? {
+        Imported::Repose(m) => serde_json::to_value(m),
+        Imported::Recoat(m) => serde_json::to_value(m),
+    }
+    .expect("reports serialize"))
 }

@@ -90,6 +90,10 @@ pub fn script(dir: &Path, study: &Study, ids: &[usize], exe: &Path) -> String {
         .collect();
     let _ = writeln!(text, "#SBATCH --job-name=recoater-{name}");
     let _ = writeln!(text, "#SBATCH --array={}", array_spec(ids));
+    if study.engine == super::StudyEngine::Liggghts {
+        // The MPI ranks of each task's `mpirun`.
+        let _ = writeln!(text, "#SBATCH --ntasks={}", s.tasks);
+    }
     let _ = writeln!(text, "#SBATCH --cpus-per-task={}", s.cpus);
     let _ = writeln!(text, "#SBATCH --mem={}M", s.memory_mb);
     let _ = writeln!(text, "#SBATCH --time={}", s.time_limit);
