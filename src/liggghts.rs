@@ -458,15 +458,31 @@ fn preamble(d: &mut String, c: &Common, meshes: &[(&str, &str, usize)]) {
            thermo_modify lost ignore norm no\n";
 }
 
-/// Writes the deck and its files into `dir` (created if missing).
-fn write_run(dir: &Path, files: &[(&str, String)]) -> Result<(), LiggghtsError> {
+/// Writes the meshes, the deck, the data file and `scenario.json` into
+/// `dir` (created if missing).
+fn write_run(
+    dir: &Path,
+    mut files: Vec<(&str, String)>,
+    deck: String,
+    data: String,
+    record: ExportRecord,
+) -> Result<Exported, LiggghtsError> {
+    files.push((DECK, deck));
+    files.push((DATA, data));
+    files.push((
+        "scenario.json",
+        serde_json::to_string_pretty(&record).expect("records serialize"),
+    ));
     std::fs::create_dir_all(dir)
         .map_err(|e| LiggghtsError::Write(format!("{}: {e}", dir.display())))?;
-    for (name, text) in files {
+    for (name, text) in &files {
         crate::fsutil::write_atomic(&dir.join(name), text.as_bytes())
             .map_err(|e| LiggghtsError::Write(e.to_string()))?;
     }
-    Ok(())
+    Ok(Exported {
+        record,
+        files: files.iter().map(|(n, _)| (*n).to_string()).collect(),
+    })
 }
 
 /// Writes the lifted-column angle-of-repose scenario (`recoater dem
@@ -590,18 +606,8 @@ pub fn export_repose(p: &ReposeParams, dir: &Path) -> Result<Exported, LiggghtsE
                 tile,
             ),
         ),
-        (DECK, d),
-        (DATA, data),
-        (
-            "scenario.json",
-            serde_json::to_string_pretty(&record).expect("records serialize"),
-        ),
     ];
-    write_run(dir, &files)?;
-    Ok(Exported {
-        record,
-        files: files.iter().map(|(n, _)| (*n).to_string()).collect(),
-    })
+    write_run(dir, files, d, data, record)
 }
 
 /// Writes the spreading scenario (`recoater dem recoat`) as a LIGGGHTS
@@ -725,18 +731,8 @@ pub fn export_recoat(p: &RecoatParams, dir: &Path) -> Result<Exported, LiggghtsE
                 tile,
             ),
         ),
-        (DECK, d),
-        (DATA, data),
-        (
-            "scenario.json",
-            serde_json::to_string_pretty(&record).expect("records serialize"),
-        ),
     ];
-    write_run(dir, &files)?;
-    Ok(Exported {
-        record,
-        files: files.iter().map(|(n, _)| (*n).to_string()).collect(),
-    })
+    write_run(dir, files, d, data, record)
 }
 
 /// Particles of a LIGGGHTS dump: positions (m) and radii (m).

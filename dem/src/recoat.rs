@@ -473,22 +473,15 @@ fn fill_heap(sim: &mut Simulation, p: &RecoatParams, g: &RecoatGeometry) {
 /// A [`ParamError`] if the parameters do not validate.
 pub fn heap_fill(params: &RecoatParams) -> Result<Vec<([f64; 3], f64)>, ParamError> {
     params.validate()?;
-    let psd = params.powder.fit();
     let g = RecoatGeometry::of(params);
-    let mut sim = scenario::powder_simulation(
+    Ok(scenario::placed_particles(
         &params.contact,
         &params.numerics,
-        &psd,
+        &params.powder.fit(),
         params.density_kg_m3,
         g.domain,
-    );
-    fill_heap(&mut sim, params, &g);
-    Ok(sim
-        .positions()
-        .iter()
-        .copied()
-        .zip(sim.radii().iter().copied())
-        .collect())
+        |sim| fill_heap(sim, params, &g),
+    ))
 }
 
 /// What is measured on a spread layer and its blade force series.

@@ -303,21 +303,14 @@ fn fill_column(sim: &mut Simulation, p: &ReposeParams) {
 /// A [`ParamError`] if the parameters do not validate.
 pub fn column_fill(params: &ReposeParams) -> Result<Vec<([f64; 3], f64)>, ParamError> {
     params.validate()?;
-    let psd = params.powder.fit();
-    let mut sim = scenario::powder_simulation(
+    Ok(scenario::placed_particles(
         &params.contact,
         &params.numerics,
-        &psd,
+        &params.powder.fit(),
         params.density_kg_m3,
         column_domain(params),
-    );
-    fill_column(&mut sim, params);
-    Ok(sim
-        .positions()
-        .iter()
-        .copied()
-        .zip(sim.radii().iter().copied())
-        .collect())
+        |sim| fill_column(sim, params),
+    ))
 }
 
 /// What is measured on a heap of the lifted-column scenario.

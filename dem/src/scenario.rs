@@ -159,6 +159,26 @@ pub fn powder_simulation(
     )
 }
 
+/// The particles `fill` places in an empty simulation of this powder and
+/// box: centre and radius, m, in the order a run numbers them. What
+/// another code is handed to start from a run's own initial state.
+pub fn placed_particles(
+    contact: &ContactParams,
+    numerics: &Numerics,
+    psd: &Lognormal,
+    density: f64,
+    domain: Domain,
+    fill: impl FnOnce(&mut Simulation),
+) -> Vec<([f64; 3], f64)> {
+    let mut sim = powder_simulation(contact, numerics, psd, density, domain);
+    fill(&mut sim);
+    sim.positions()
+        .iter()
+        .copied()
+        .zip(sim.radii().iter().copied())
+        .collect()
+}
+
 /// Fills the box [lo, hi] with non-overlapping spheres drawn from `psd`
 /// (by random sequential addition, largest first) up to a solid volume of
 /// `target_m3` or until no more fit. Along a periodic axis the box must
