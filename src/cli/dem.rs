@@ -36,12 +36,14 @@ pub enum DemCmd {
     /// `calibration.svg` in `--out` (docs/dem.md).
     Calibrate(CalibrateArgs),
     /// Writes a scenario as a run of another DEM code (LIGGGHTS): its
-    /// input deck, wall meshes and `scenario.json` in `--out`; run it
-    /// there with `liggghts -in in.recoater` (docs/dem.md).
+    /// input deck, wall meshes, starting particles and `scenario.json` in
+    /// `--out`; run it there with `liggghts -in in.recoater -screen
+    /// screen.txt` (docs/dem.md).
     Export(ExportArgs),
     /// Reads a finished run of another DEM code (LIGGGHTS) back: measures
-    /// its last dump with the embedded run's code and writes
-    /// `metrics.json` and `profile.csv` into the run's directory.
+    /// its last dump (and a spreading run's blade force log) with the
+    /// embedded run's code and writes `metrics.json` and `profile.csv` (a
+    /// heap) or `forces.csv` (a spreading run) into the run's directory.
     Import(ImportArgs),
     /// One scenario on the embedded DEM and on LIGGGHTS, several seeds
     /// each, from the same starting particles: the metrics side by side
