@@ -105,19 +105,13 @@ impl Emu {
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut buf = [0u8; 1024];
         loop {
+            // Biased, faults first: a fault injected before the driver
+            // writes a line takes effect before the board reads that line
+            // (an unbiased select could read and step first when the host
+            // is busy). Then the motion step, so that input waiting on the
+            // line never starves the board's clock.
             tokio::select! {
-                r = master.read(&mut buf) => match r {
-                    Ok(n) if n > 0 => {
-                        if buf[..n].contains(&FEEDHOLD) {
-                            *self.stats.last_feedhold_read.lock().unwrap_or_else(|e| e.into_inner()) =
-                                Some(std::time::Instant::now());
-                        }
-                        self.stats.bytes_in.fetch_add(n as u64, Ordering::Relaxed);
-                        self.wire.extend(&buf[..n]);
-                    }
-                    // No reader on the other side for now; try again shortly.
-                    _ => tokio::time::sleep(Duration::from_millis(5)).await,
-                },
+                biased;
                 f = ctl.recv() => match f {
                     None => return,
                     Some(Fault::DropLink { down_for }) => {
@@ -141,6 +135,18 @@ impl Emu {
                     Some(f) => self.fault(f),
                 },
                 _ = tick.tick() => self.step(),
+                r = master.read(&mut buf) => match r {
+                    Ok(n) if n > 0 => {
+                        if buf[..n].contains(&FEEDHOLD) {
+                            *self.stats.last_feedhold_read.lock().unwrap_or_else(|e| e.into_inner()) =
+                                Some(std::time::Instant::now());
+                        }
+                        self.stats.bytes_in.fetch_add(n as u64, Ordering::Relaxed);
+                        self.wire.extend(&buf[..n]);
+                    }
+                    // No reader on the other side for now; try again shortly.
+                    _ => tokio::time::sleep(Duration::from_millis(5)).await,
+                },
             }
             let _ = &slave;
             if !self.out.is_empty() {
