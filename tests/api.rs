@@ -101,6 +101,11 @@ fn unknown_ids_and_paths_are_404() {
     let d = Daemon::start(dir.path(), 20.0);
     assert_error(d.get("/api/v1/recoats/999"), 404, "recoat 999 not found");
     assert_error(d.get("/api/v1/recoats/999/trace"), 404, "not found");
+    assert_error(
+        d.get("/api/v1/runs/999/trace.json"),
+        404,
+        "run 999 not found",
+    );
     assert_error(d.get("/api/v1/recoats/abc"), 404, "not found");
     assert_error(d.get("/api/v2/nothing"), 404, "no such endpoint");
 }
@@ -166,6 +171,16 @@ fn conflict_and_stop(stepper: &str) {
     let trace = Trace::parse(&csv);
     assert!(trace.rows.len() > 100);
     assert!(trace.rows.last().unwrap()[1] > 59.0);
+    // Its sidecar is served as stored, naming the trace's columns.
+    let sidecar = d.get_json(&format!("/api/v1/runs/{id}/trace.json"));
+    let stored: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join(format!("runs/{id}/trace.json"))).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(sidecar, stored);
+    assert_eq!(sidecar["run_id"], id);
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    assert_eq!(sidecar["columns"], json!(header));
 
     // The machine accepts a new recoat after a stop.
     let r = d.post_json(

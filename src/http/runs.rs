@@ -13,6 +13,7 @@ pub(super) fn routes() -> OpenApiRouter<AppState> {
         .routes(routes!(list_runs))
         .routes(routes!(get_run))
         .routes(routes!(get_trace))
+        .routes(routes!(get_trace_sidecar))
 }
 
 /// Query of `GET /api/v1/runs`.
@@ -184,6 +185,38 @@ async fn get_recoat_trace(state: State<AppState>, id: Path<String>) -> Result<Re
     responses((status = 200, description = "The trace CSV", content_type = "text/csv", body = String), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 async fn get_trace(state: State<AppState>, id: Path<String>) -> Result<Response, ApiError> {
     trace_csv(state, id).await
+}
+
+#[utoipa::path(get, path = "/api/v1/runs/{id}/trace.json", tag = "runs", summary = "A trace's sidecar: its columns, calibration, rates and tare",
+    params(("id" = u64, Path, description = "Run id")),
+    responses((status = 200, description = "The run's trace.json: `columns`, `run_id`, `calibration_id`, `positioner_model_id`, `sample_rate_hz`, `decimation`, `tare_uv`, `t0_device_s`, `raw_file`", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
+async fn get_trace_sidecar(
+    State(s): State<AppState>,
+    Path(raw): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = run_id(&raw)?;
+    if !s.runs.exists(id).map_err(store_error)? {
+        return Err(ApiError::not_found(format_args!("run {id}")));
+    }
+    let path = s.runs.run_dir(id).join("trace.json");
+    match tokio::fs::read(&path).await {
+        // Served as stored, after checking that it is JSON: the recorder
+        // writes it whole (atomically) when recording starts.
+        Ok(bytes) if serde_json::from_slice::<serde_json::Value>(&bytes).is_ok() => {
+            Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
+        }
+        Ok(_) => Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("the trace sidecar of run {id} is not JSON"),
+        )),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(
+            format_args!("trace sidecar of run {id} (recording has not started)"),
+        )),
+        Err(e) => Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("cannot read the trace sidecar of run {id}: {e}"),
+        )),
+    }
 }
 
 async fn trace_csv(
