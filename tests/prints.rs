@@ -187,3 +187,65 @@ fn queued_recoats_run_in_order_and_stop_clears_the_queue() {
     std::thread::sleep(Duration::from_millis(500));
     assert_eq!(d.status()["state"], "idle");
 }
+
+/// A recoat queued while a direct one (started on an idle machine, outside
+/// the queue) is running waits for it and then runs, instead of being
+/// refused by the machine; a print queued behind them does the same. A
+/// stop while they wait aborts them before they start.
+#[test]
+fn queued_jobs_wait_for_a_direct_recoat_in_progress() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = Daemon::start(dir.path(), 5.0);
+    let start = |body: Value| {
+        let r = d.post_json("/api/v1/recoats", &body);
+        assert_eq!(r.status(), 202);
+        r.json::<Value>().unwrap()["id"].as_u64().unwrap()
+    };
+    let direct = start(json!({"velocity_mm_s": 50, "layer_um": 50, "travel_mm": 100}));
+    let queued =
+        start(json!({"velocity_mm_s": 150, "layer_um": 50, "travel_mm": 20, "queue": true}));
+    let r = d.post_json(
+        "/api/v1/prints",
+        &json!({"layers": 1, "velocity_mm_s": 150, "layer_um": 50, "travel_mm": 20, "monitor": {"enabled": false}}),
+    );
+    assert_eq!(r.status(), 201);
+    let print = r.json::<Value>().unwrap()["id"].as_u64().unwrap();
+    // While they wait, a direct recoat is refused: the queue holds the machine.
+    let r = d.post_json(
+        "/api/v1/recoats",
+        &json!({"velocity_mm_s": 150, "layer_um": 50}),
+    );
+    assert_eq!(r.status(), 409);
+
+    let a = d.wait_run(direct, Duration::from_secs(60), |r| {
+        r["state"] != "running" && r["state"] != "queued"
+    });
+    let b = d.wait_run(queued, Duration::from_secs(60), |r| {
+        r["state"] != "running" && r["state"] != "queued"
+    });
+    assert_eq!(a["state"], "completed", "{a}");
+    assert_eq!(b["state"], "completed", "{b}");
+    assert!(b["started_at"].as_str().unwrap() >= a["finished_at"].as_str().unwrap());
+    let p = common::wait_print(&d, print, "the print", 60, |p| {
+        p["state"] == "completed" || p["state"] == "failed"
+    });
+    assert_eq!(p["state"], "completed", "{p}");
+
+    // Stopped while waiting behind a direct recoat: aborted, never started.
+    let direct = start(json!({"velocity_mm_s": 20, "layer_um": 50}));
+    let queued =
+        start(json!({"velocity_mm_s": 150, "layer_um": 50, "travel_mm": 20, "queue": true}));
+    d.wait_status(Duration::from_secs(20), |s| s["phase"] == "pass");
+    assert_eq!(d.post_json("/api/v1/stop", &json!({})).status(), 200);
+    assert_eq!(
+        d.get_json(&format!("/api/v1/runs/{direct}"))["state"],
+        "aborted"
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let q = d.get_json(&format!("/api/v1/runs/{queued}"));
+    assert_eq!(q["state"], "aborted", "{q}");
+    assert!(q["started_at"].is_null(), "{q}");
+    let s = d.status();
+    assert_eq!(s["state"], "idle");
+    assert_eq!(s["piezo"]["left_v"], 0.0);
+}

@@ -322,15 +322,46 @@ impl Jobs {
                 inner.active = inner.queue.pop_front();
                 inner.active.clone()
             };
+            if job.is_some() {
+                self.machine_free().await;
+            }
             match job {
                 None => self.notify.notified().await,
                 Some(Job::Recoat { run, params }) => {
-                    self.run_one(run, params).await;
+                    // Stopped while it waited for the machine: closed already.
+                    if !self.runs.get(run).is_some_and(|r| r.state.is_final()) {
+                        self.run_one(run, params).await;
+                    }
                 }
                 Some(Job::Print { id }) => self.run_print(id).await,
                 Some(Job::Sequence { run, plan }) => self.run_sequence(run, &plan).await,
             }
             self.lock().active = None;
+        }
+    }
+
+    /// Waits until nothing else holds the machine: a recoat the API started
+    /// directly on an idle machine, an identification or a calibration
+    /// reading may still be under way when a queued job comes up, and the
+    /// job must wait for it rather than be refused. Returns at once if the
+    /// device task has ended (the job is then refused as unavailable).
+    async fn machine_free(&self) {
+        let mut w = self.device.watch();
+        loop {
+            {
+                let s = w.borrow_and_update();
+                if s.current_run.is_none()
+                    && matches!(
+                        s.state,
+                        crate::machine::DaemonState::Idle | crate::machine::DaemonState::Stopped
+                    )
+                {
+                    return;
+                }
+            }
+            if w.changed().await.is_err() {
+                return;
+            }
         }
     }
 
