@@ -367,7 +367,18 @@ impl Jobs {
 
     /// Carries out a queued run and waits for its end.
     async fn run_one(&self, run: u64, params: RecoatParams) -> Option<RunRecord> {
-        match self.device.run_queued(run, params).await {
+        let mut started = self.device.run_queued(run, params).await;
+        // Another run got to the machine first (a direct recoat the API
+        // started just before this job came up): wait for it, then start.
+        while let Err(crate::machine::StartError::Busy(other)) = started {
+            self.wait_final(other).await;
+            self.machine_free().await;
+            if self.runs.get(run).is_some_and(|r| r.state.is_final()) {
+                return None;
+            }
+            started = self.device.run_queued(run, params).await;
+        }
+        match started {
             Ok(_) => Some(self.wait_final(run).await),
             Err(e) => {
                 tracing::warn!(run, "queued run not started: {e}");

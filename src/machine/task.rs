@@ -82,6 +82,12 @@ where
                         },
                     ) {
                         Ok(rec) => {
+                            // Busy before the caller hears of the run: a
+                            // job that looks at the status after this
+                            // reply sees the run in progress.
+                            self.status.state = DaemonState::Recoating;
+                            self.status.current_run = Some(rec.id);
+                            self.publish();
                             let _ = reply.send(Ok(rec.id));
                             if self.run_recoat(rec.id, params).await {
                                 break;

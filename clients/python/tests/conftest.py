@@ -10,6 +10,8 @@ directory) expect.
 
 from __future__ import annotations
 
+import functools
+import inspect
 import os
 import secrets
 import subprocess
@@ -21,7 +23,46 @@ from pathlib import Path
 
 import pytest
 
-from recoater_client import Recoater
+from recoater_client import CalibrationSession, PrintJob, Recoater, RecoatRun, SequenceJob
+
+# Every public method of the client and its handles is counted when called;
+# a full run of the suite fails if one was never used (see
+# pytest_sessionfinish).
+CALLED: set[str] = set()
+PUBLIC: set[str] = set()
+
+
+def _count_calls(cls: type) -> None:
+    for name, f in list(vars(cls).items()):
+        if name.startswith("_") or not inspect.isfunction(f):
+            continue
+        key = f"{cls.__name__}.{name}"
+        PUBLIC.add(key)
+
+        @functools.wraps(f)
+        def counted(*args, __f=f, __key=key, **kwargs):  # type: ignore[no-untyped-def]
+            CALLED.add(__key)
+            return __f(*args, **kwargs)
+
+        setattr(cls, name, counted)
+
+
+for _cls in (Recoater, RecoatRun, PrintJob, SequenceJob, CalibrationSession):
+    _count_calls(_cls)
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """On a full, passing run: every public method was exercised."""
+    opt = session.config.option
+    here = Path(__file__).resolve().parent
+    whole_dir = all(Path(a).resolve() == here for a in session.config.args)
+    full = not opt.keyword and not opt.markexpr and not opt.lf and whole_dir
+    if exitstatus != 0 or not full or session.testscollected == 0:
+        return
+    missing = sorted(PUBLIC - CALLED)
+    if missing:
+        session.config.get_terminal_writer().line(f"client methods no test called: {missing}", red=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 REPO = Path(__file__).resolve().parents[3]
 

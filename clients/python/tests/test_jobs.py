@@ -147,6 +147,7 @@ def test_a_calibration_session_and_the_discrepancy_workflow_on_its_runs(client: 
     place(s.current)
     s.confirm()
     assert s.snapshot["step"] == 1 and len(s.snapshot["readings"]) == 1
+    assert s.refresh()["readings"] == s.snapshot["readings"]
     assert s.cancel()["state"] == "cancelled"
     assert client.calibration()["state"] == "cancelled"
     with pytest.raises(Conflict):
