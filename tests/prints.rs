@@ -243,7 +243,8 @@ fn queued_jobs_wait_for_a_direct_recoat_in_progress() {
     );
     std::thread::sleep(Duration::from_millis(300));
     let q = d.get_json(&format!("/api/v1/runs/{queued}"));
-    assert_eq!(q["state"], "aborted", "{q}");
+    let dr = d.get_json(&format!("/api/v1/runs/{direct}"));
+    assert_eq!(q["state"], "aborted", "{q}\n{dr}");
     assert!(q["started_at"].is_null(), "{q}");
     let s = d.status();
     assert_eq!(s["state"], "idle");

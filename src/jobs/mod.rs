@@ -226,12 +226,19 @@ impl Jobs {
         let mut inner = self.lock();
         inner.closed |= close;
         let mut all: Vec<Job> = inner.queue.drain(..).collect();
-        all.extend(
-            inner
-                .active
-                .clone()
-                .filter(|j| !matches!(j, Job::Sequence { .. })),
-        );
+        // A recoat job that has not reached the machine yet (it waits for
+        // the machine to be free) is taken from the runner too, so that it
+        // never starts once the machine is free again.
+        if matches!(inner.active, Some(Job::Recoat { .. })) {
+            all.extend(inner.active.take());
+        } else {
+            all.extend(
+                inner
+                    .active
+                    .clone()
+                    .filter(|j| !matches!(j, Job::Sequence { .. })),
+            );
+        }
         if let Some((_, c)) = &inner.sequence {
             c.cancel(why);
         }
@@ -328,8 +335,8 @@ impl Jobs {
             match job {
                 None => self.notify.notified().await,
                 Some(Job::Recoat { run, params }) => {
-                    // Stopped while it waited for the machine: closed already.
-                    if !self.runs.get(run).is_some_and(|r| r.state.is_final()) {
+                    // Taken by a stop while it waited for the machine.
+                    if self.recoat_still_active(run) {
                         self.run_one(run, params).await;
                     }
                 }
@@ -365,6 +372,12 @@ impl Jobs {
         }
     }
 
+    /// Whether queued recoat `run` is still the runner's job: a stop takes
+    /// it (and closes it `aborted`) while it waits for the machine.
+    fn recoat_still_active(&self, run: u64) -> bool {
+        matches!(self.lock().active, Some(Job::Recoat { run: r, .. }) if r == run)
+    }
+
     /// Carries out a queued run and waits for its end.
     async fn run_one(&self, run: u64, params: RecoatParams) -> Option<RunRecord> {
         let mut started = self.device.run_queued(run, params).await;
@@ -373,7 +386,7 @@ impl Jobs {
         while let Err(crate::machine::StartError::Busy(other)) = started {
             self.wait_final(other).await;
             self.machine_free().await;
-            if self.runs.get(run).is_some_and(|r| r.state.is_final()) {
+            if !self.recoat_still_active(run) {
                 return None;
             }
             started = self.device.run_queued(run, params).await;
