@@ -194,50 +194,49 @@ async fn get_trace_sidecar(
     State(s): State<AppState>,
     Path(raw): Path<String>,
 ) -> Result<Response, ApiError> {
-    let id = run_id(&raw)?;
-    if !s.runs.exists(id).map_err(store_error)? {
-        return Err(ApiError::not_found(format_args!("run {id}")));
-    }
-    let path = s.runs.run_dir(id).join("trace.json");
-    match tokio::fs::read(&path).await {
-        // Served as stored, after checking that it is JSON: the recorder
-        // writes it whole (atomically) when recording starts.
-        Ok(bytes) if serde_json::from_slice::<serde_json::Value>(&bytes).is_ok() => {
-            Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
-        }
-        Ok(_) => Err(ApiError::new(
+    let (id, bytes) = run_file(&s, &raw, "trace.json", "run", "trace sidecar").await?;
+    // Served as stored, after checking that it is JSON: the recorder writes
+    // it whole (atomically) when recording starts.
+    if serde_json::from_slice::<serde_json::Value>(&bytes).is_err() {
+        return Err(ApiError::new(
             StatusCode::INTERNAL_SERVER_ERROR,
             format!("the trace sidecar of run {id} is not JSON"),
-        )),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(
-            format_args!("trace sidecar of run {id} (recording has not started)"),
-        )),
-        Err(e) => Err(ApiError::new(
-            StatusCode::INTERNAL_SERVER_ERROR,
-            format!("cannot read the trace sidecar of run {id}: {e}"),
-        )),
+        ));
     }
+    Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
 }
 
 async fn trace_csv(
     State(s): State<AppState>,
     Path(raw): Path<String>,
 ) -> Result<Response, ApiError> {
-    let id = run_id(&raw)?;
-    // A run whose record is damaged still has its trace.
+    let (_, bytes) = run_file(&s, &raw, "trace.csv", "recoat", "trace").await?;
+    Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], bytes).into_response())
+}
+
+/// Reads `file` of the run whose id is `raw`: 404 for no such run (named
+/// `noun {id}`) or no such file yet (recording has not started), 500 for
+/// any other read error, naming `what` but not where it lives. A run whose
+/// record is damaged still has its files.
+async fn run_file(
+    s: &AppState,
+    raw: &str,
+    file: &str,
+    noun: &str,
+    what: &str,
+) -> Result<(u64, Vec<u8>), ApiError> {
+    let id = run_id(raw)?;
     if !s.runs.exists(id).map_err(store_error)? {
-        return Err(ApiError::not_found(format_args!("recoat {id}")));
+        return Err(ApiError::not_found(format_args!("{noun} {id}")));
     }
-    match tokio::fs::read(s.runs.trace_path(id)).await {
-        Ok(bytes) => {
-            Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], bytes).into_response())
-        }
+    match tokio::fs::read(s.runs.run_dir(id).join(file)).await {
+        Ok(bytes) => Ok((id, bytes)),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(
-            format_args!("trace of recoat {id} (recording has not started)"),
+            format_args!("{what} of {noun} {id} (recording has not started)"),
         )),
         Err(e) => Err(ApiError::new(
             StatusCode::INTERNAL_SERVER_ERROR,
-            format!("cannot read the trace of recoat {id}: {e}"),
+            format!("cannot read the {what} of {noun} {id}: {e}"),
         )),
     }
 }

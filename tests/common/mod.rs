@@ -519,31 +519,4 @@ pub fn calibration_step(d: &Daemon, session: &Value) -> Value {
 
 /// A guided weight calibration: three positions, both axes, two weights
 /// each (18 readings, 200 samples each).
-pub const WEIGHT_SEQUENCE: &str = r#"
-samples = 200
-settle_s = 0.1
-[[group]]
-axis = "normal"
-position = -1
-masses_g = [20, 50]
-[[group]]
-axis = "normal"
-position = 0
-masses_g = [20, 50]
-[[group]]
-axis = "normal"
-position = 1
-masses_g = [20, 50]
-[[group]]
-axis = "shear"
-position = -1
-masses_g = [100, 150]
-[[group]]
-axis = "shear"
-position = 0
-masses_g = [100, 150]
-[[group]]
-axis = "shear"
-position = 1
-masses_g = [100, 150]
-"#;
+pub const WEIGHT_SEQUENCE: &str = include_str!("../fixtures/weight-sequence.toml");

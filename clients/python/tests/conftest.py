@@ -196,32 +196,6 @@ def viewer(daemon: Daemon) -> Iterator[Recoater]:
 SHORT = {"velocity_mm_s": 100.0, "layer_um": 50.0, "travel_mm": 20.0}
 
 #: A guided weight calibration like the thesis's, small: three positions,
-#: both axes, two weights each (18 readings of 200 samples).
-WEIGHT_SEQUENCE = """
-samples = 200
-settle_s = 0.1
-[[group]]
-axis = "normal"
-position = -1
-masses_g = [20, 50]
-[[group]]
-axis = "normal"
-position = 0
-masses_g = [20, 50]
-[[group]]
-axis = "normal"
-position = 1
-masses_g = [20, 50]
-[[group]]
-axis = "shear"
-position = -1
-masses_g = [100, 150]
-[[group]]
-axis = "shear"
-position = 0
-masses_g = [100, 150]
-[[group]]
-axis = "shear"
-position = 1
-masses_g = [100, 150]
-"""
+#: both axes, two weights each (18 readings of 200 samples); the Rust tests'
+#: own.
+WEIGHT_SEQUENCE = (REPO / "tests" / "fixtures" / "weight-sequence.toml").read_text()
