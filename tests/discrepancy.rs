@@ -10,7 +10,7 @@ mod common;
 use std::path::Path;
 use std::process::Command;
 
-use recoater::discrepancy::synth::{Hidden, Truth, unit_residual};
+use recoater::discrepancy::synth::{Hidden, Sessions, Truth, unit_residual};
 use serde_json::Value;
 
 fn discrepancy(dataset: &Path, out: &Path, seed: u64) -> std::process::Output {
@@ -147,6 +147,92 @@ fn force_effects_alone_are_found() {
         ],
         [0.02, 0.1],
     );
+}
+
+/// Zero drift across sessions (issue 24): four weight sessions whose time
+/// stamps continue from file to file, once with the bridges never zeroed
+/// again (one logging run split into files) and once with each session
+/// zeroed at its start; small (2× the detection limit) and large (10×) at
+/// both noise levels. Each is named `zero_drift` with the held-out gap cut
+/// by ≥ 30 %, and the report says which zero it assumed.
+#[test]
+fn zero_drift_across_sessions_follows_their_clock_and_zeros() {
+    let h = Hidden::ZeroDrift;
+    let unit = unit_residual(h, true);
+    let mut seed = 40;
+    for (sessions, assumed) in [
+        (Sessions::OneLog, "one zero for all"),
+        (Sessions::ContinuingZeroed, "each session zeroed"),
+    ] {
+        for noise in [0.02, 0.1] {
+            for multiple in [2.0, 10.0] {
+                let mut t = Truth::base(false, noise);
+                if let Truth::Force(f) = &mut t {
+                    f.sessions = sessions;
+                    f.runs = 4;
+                }
+                t.hide(h, multiple * noise / unit);
+                seed += 1;
+                let r = report(&t, seed);
+                let what = format!("{sessions:?} ×{multiple} at {noise}");
+                assert_eq!(r["verdict"], "accepted", "{what}: {r}");
+                assert_eq!(accepted(&r), vec!["zero_drift"], "{what}: {r}");
+                let a = &r["accepted"][0];
+                let red = 1.0
+                    - a["heldout_after"].as_f64().unwrap() / a["heldout_before"].as_f64().unwrap();
+                assert!(red >= 0.3, "{what}: held-out cut {red}: {r}");
+                let notes = r["assumptions"].to_string();
+                assert!(notes.contains(assumed), "{what}: {notes}");
+            }
+        }
+    }
+}
+
+/// Structure beyond the noise that no candidate describes: a normal
+/// sensitivity that saturates with the load (a term in F², which none of
+/// the force candidates has). The verdict is `unexplained`, not `none`,
+/// and the report names the best candidate and why it was rejected.
+#[test]
+fn structure_no_candidate_describes_is_unexplained() {
+    let d = tempfile::tempdir().unwrap();
+    let data = d.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    Truth::base(false, 0.05).write(&data, 7).unwrap();
+    // −0.4 µV/N² · F² on each normal bridge of every loaded normal reading.
+    for k in 1..=3 {
+        let f = data.join(format!("cal{k}.csv"));
+        let text = std::fs::read_to_string(&f).unwrap();
+        let mut out = String::new();
+        for (i, line) in text.lines().enumerate() {
+            let mut cells: Vec<String> = line.split(',').map(str::to_string).collect();
+            if i > 0 && cells[2] == "normal" {
+                let force = cells[1].parse::<f64>().unwrap() * 1e-3 * 9.80665;
+                for c in &mut cells[4..6] {
+                    let v: f64 = c.parse().unwrap();
+                    *c = format!("{:.5}", v - 20.0 * force * force);
+                }
+            }
+            out.push_str(&cells.join(","));
+            out.push('\n');
+        }
+        std::fs::write(&f, out).unwrap();
+    }
+    let out = d.path().join("report");
+    let o = discrepancy(&data, &out, 3);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(r["verdict"], "unexplained", "{r}");
+    assert!(accepted(&r).is_empty(), "{r}");
+    let rej = &r["rejected"];
+    assert!(
+        rej["effect"].is_string() && rej["reason"].is_string(),
+        "{r}"
+    );
+    assert!(rej["delta_bic"].is_number(), "{r}");
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("**Verdict: unexplained.**"), "{md}");
+    assert!(md.contains("Best candidate not accepted"), "{md}");
 }
 
 /// Negative controls: nothing hidden → `none` (≥ 95 % of seeds; with 10
@@ -455,7 +541,8 @@ fn the_daemon_runs_the_workflow_on_stored_runs() {
     let report: Value = r.json().unwrap();
     assert_eq!(report["kind"], "force", "{report}");
     assert!(
-        ["accepted", "ambiguous", "none"].contains(&report["verdict"].as_str().unwrap()),
+        ["accepted", "ambiguous", "none", "unexplained"]
+            .contains(&report["verdict"].as_str().unwrap()),
         "{report}"
     );
     let report_dir = Path::new(report["report_dir"].as_str().unwrap());

@@ -6,7 +6,7 @@
 //! `DISCREPANCY_SEEDS=10 cargo test --test discrepancy_matrix -- --ignored --nocapture`
 //! (default 10 seeds per case) prints the table of docs/discrepancy.md.
 
-use recoater::discrepancy::synth::{ForceProtocol, Hidden, Truth};
+use recoater::discrepancy::synth::{ForceProtocol, Hidden, Sessions, Truth};
 use recoater::discrepancy::{Analysis, Verdict, analyse, load_dataset, problem};
 
 const POSITIONER_NOISE_UM: [f64; 2] = [0.05, 0.2];
@@ -195,6 +195,40 @@ fn blind_matrix() {
         }
     }
     all_single.row("**all single effects**");
+    // Zero drift over four sessions on one continuing clock (an hour
+    // between them): never zeroed again, or zeroed at each start.
+    let unit = recoater::discrepancy::synth::unit_residual(Hidden::ZeroDrift, true);
+    let mut all_sessions = Tally::default();
+    for (sessions, how) in [
+        (Sessions::OneLog, "one clock, never re-zeroed"),
+        (
+            Sessions::ContinuingZeroed,
+            "one clock, zeroed at each start",
+        ),
+    ] {
+        for (mi, mult) in [2.0, 10.0].into_iter().enumerate() {
+            for (ni, noise) in FORCE_NOISE_UV.into_iter().enumerate() {
+                let mut tally = Tally::default();
+                for s in 0..seeds {
+                    let mut t = Truth::base(false, noise);
+                    if let Truth::Force(f) = &mut t {
+                        f.sessions = sessions;
+                        f.runs = 4;
+                    }
+                    let jitter = 0.9 + 0.2 * ((s * 7919 % 101) as f64 / 100.0);
+                    t.hide(Hidden::ZeroDrift, mult * jitter * noise / unit);
+                    let (a, secs) = timed(&t, 3000 + 100 * ni as u64 + s);
+                    tally.add(&a, &t, &[Hidden::ZeroDrift], secs);
+                    all_sessions.add(&a, &t, &[Hidden::ZeroDrift], secs);
+                }
+                tally.row(&format!(
+                    "zero_drift {} (×{mult} limit), 4 sessions, {how}, noise {noise}",
+                    ["small", "large"][mi]
+                ));
+            }
+        }
+    }
+    all_sessions.row("**zero drift across sessions**");
     for (label, h) in [
         ("positioner", Hidden::Hysteresis),
         ("force", Hidden::Crosstalk),
@@ -205,7 +239,7 @@ fn blind_matrix() {
         } else {
             FORCE_NOISE_UV
         };
-        let mut none = 0;
+        let (mut none, mut unexplained, mut found) = (0, 0, 0);
         let mut n = 0;
         let mut slow: f64 = 0.0;
         for (ni, noise) in noises.into_iter().enumerate() {
@@ -214,15 +248,18 @@ fn blind_matrix() {
                 let (a, secs) = timed(&t, 5000 + 1000 * ni as u64 + s);
                 slow = slow.max(secs);
                 n += 1;
-                if a.verdict == Verdict::None {
-                    none += 1;
+                match a.verdict {
+                    Verdict::None => none += 1,
+                    Verdict::Unexplained => unexplained += 1,
+                    Verdict::Accepted | Verdict::Ambiguous => found += 1,
                 }
             }
         }
+        // A false discovery names an effect; `unexplained` (the gate's
+        // 1 % false alarm with no candidate accepted) names none.
         println!(
-            "| negative control, {label} | {n} | none {none}/{n} ({:.0} %) | {} | — | — | {slow:.2} |",
+            "| negative control, {label} | {n} | none {none}/{n} ({:.0} %), unexplained {unexplained} | {found} | — | — | {slow:.2} |",
             100.0 * none as f64 / n as f64,
-            n - none
         );
     }
     // Confusable: hysteresis or creep hidden, sweeps without holds.

@@ -91,8 +91,17 @@ fn recoat_produces_a_consistent_trace(stepper: &str) {
         (took - expected).abs() < 0.1 * expected,
         "pass took {took} s, expected {expected} s"
     );
+    // The pass phase runs from the start of recording to the status read
+    // that finds the axis arrived: the trace's arrival time, plus at most
+    // the latency of that read. It also holds the time the board took to
+    // accept the move, which on a busy machine (device time runs 5× wall
+    // time here) can be tenths of a device second, so it is checked
+    // against the trace's own clock rather than the kinematics.
     let pass_s = run["timings"]["pass_s"].as_f64().unwrap();
-    assert!((pass_s - expected).abs() < 0.1 * expected, "{pass_s}");
+    assert!(
+        pass_s >= end - 0.01 && pass_s - end < 0.1 * expected,
+        "pass_s {pass_s}, arrival in the trace at {end} s"
+    );
 
     // x(t) never goes back during the pass, and ends at the travel.
     for w in trace.rows.windows(2) {

@@ -915,6 +915,12 @@ function renderReport(r) {
     const params = Object.entries(a.parameters).map(([k, v]) => `${k} = ${fmt(v.value, 4)} ± ${fmt(v.stderr, 4)}`).join(", ");
     box.append(el("p", {}, el("strong", {}, a.effect), ` (ΔBIC ${fmt(a.delta_bic, 1)}; held-out ${fmt(a.heldout_before, 3)} → ${fmt(a.heldout_after, 3)}): ${params}`));
   }
+  if (r.verdict === "none") box.append(el("p", {}, "The base model fits within the noise."));
+  if (r.verdict === "unexplained") box.append(el("p", {}, "Structure beyond the noise that no candidate explains well enough to accept."));
+  if (r.rejected) {
+    box.append(el("p", {}, `Best candidate not accepted: `, el("strong", {}, r.rejected.effect), ` (ΔBIC ${fmt(r.rejected.delta_bic, 1)}): ${r.rejected.reason}`));
+  }
+  for (const note of r.assumptions || []) box.append(el("p", { class: "note" }, `Assumed: ${note}`));
   if (r.ambiguous_between.length) {
     box.append(el("p", {}, `Ambiguous between ${r.ambiguous_between.join(" and ")}. ${r.discriminating_measurement ? "Would tell them apart: " + r.discriminating_measurement : ""}`));
   }

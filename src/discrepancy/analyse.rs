@@ -75,8 +75,39 @@ pub enum Verdict {
     Accepted,
     /// Two effects explain the residual alike.
     Ambiguous,
-    /// No effect beyond the noise.
+    /// The base model fits within the noise: no structure beyond it.
     None,
+    /// Structure beyond the noise, but no candidate effect explains it
+    /// well enough to be accepted (the report names the best and why it
+    /// was rejected): something the candidates do not describe.
+    Unexplained,
+}
+
+impl Verdict {
+    /// The verdict as report.json writes it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Verdict::Accepted => "accepted",
+            Verdict::Ambiguous => "ambiguous",
+            Verdict::None => "none",
+            Verdict::Unexplained => "unexplained",
+        }
+    }
+}
+
+/// The best candidate of a step that was not accepted, and why.
+#[derive(Debug, Clone)]
+pub struct Rejected {
+    /// Effect name.
+    pub effect: &'static str,
+    /// Its BIC gain over the model without it.
+    pub delta_bic: f64,
+    /// Whether its parameters were in their physical range.
+    pub physical: bool,
+    /// Held-out RMS reduction and its 95 % interval, when it got that far.
+    pub heldout: Option<(f64, (f64, f64))>,
+    /// Why it was not accepted, for a person.
+    pub reason: String,
 }
 
 /// What [`analyse`] found.
@@ -94,6 +125,8 @@ pub struct Analysis {
     pub discriminating_measurement: Option<&'static str>,
     /// Why the loop stopped, for the report.
     pub stop_reason: String,
+    /// The best candidate of the last step when none was accepted there.
+    pub rejected: Option<Rejected>,
     /// Base parameters from the final fit.
     pub base_params: Vec<(&'static str, Estimate)>,
     /// Candidate scores at every step.
@@ -242,6 +275,7 @@ struct Trace {
     runner_up: Option<(&'static str, f64)>,
     ambiguous_between: Vec<&'static str>,
     discriminating_measurement: Option<&'static str>,
+    rejected: Option<Rejected>,
 }
 
 /// The best viable candidate of a step.
@@ -455,9 +489,28 @@ fn step<'a>(
         .nth(1)
         .map(|s| (s.0.effect, s.0.delta_bic));
     let Some((best, best_fit)) = viable.first().map(|s| (&s.0, &s.1)) else {
-        return ControlFlow::Break(format!(
+        let reason = format!(
             "no candidate effect gains ΔBIC > {MIN_DELTA_BIC} with parameters in their physical range"
-        ));
+        );
+        // The best of them by ΔBIC, and what it lacked.
+        trace.rejected = scored.first().map(|(b, _)| Rejected {
+            effect: b.effect,
+            delta_bic: b.delta_bic,
+            physical: b.physical,
+            heldout: None,
+            reason: if b.physical {
+                format!(
+                    "it gains ΔBIC {:.1} on the training runs; more than {MIN_DELTA_BIC} is needed",
+                    b.delta_bic
+                )
+            } else {
+                format!(
+                    "its parameters leave their physical range (ΔBIC {:.1})",
+                    b.delta_bic
+                )
+            },
+        });
+        return ControlFlow::Break(reason);
     };
     let best = Best {
         scored: best,
@@ -514,14 +567,23 @@ fn step<'a>(
         cur.resid = two.resid;
         return ControlFlow::Continue(());
     }
-    ControlFlow::Break(format!(
-        "`{}` gains ΔBIC {:.1} on the training runs but reduces the held-out gap by {:.0} % (95 % interval {:.0} … {:.0} %); {:.0} % and an interval above 0 are needed",
-        best.scored.effect,
-        best.scored.delta_bic,
+    let why = format!(
+        "it reduces the held-out gap by {:.0} % (95 % interval {:.0} … {:.0} %); {:.0} % and an interval above 0 are needed",
         100.0 * gap.reduction,
         100.0 * gap.ci.0,
         100.0 * gap.ci.1,
         100.0 * MIN_HELDOUT_REDUCTION
+    );
+    trace.rejected = Some(Rejected {
+        effect: best.scored.effect,
+        delta_bic: best.scored.delta_bic,
+        physical: true,
+        heldout: Some((gap.reduction, gap.ci)),
+        reason: why.clone(),
+    });
+    ControlFlow::Break(format!(
+        "`{}` gains ΔBIC {:.1} on the training runs but {why}",
+        best.scored.effect, best.scored.delta_bic,
     ))
 }
 
@@ -574,12 +636,24 @@ pub fn analyse(p: &Problem, seed: u64) -> Result<Analysis, Error> {
         }
     };
     final_params(p, &mut cur);
+    // No effect accepted: `none` when the base model fits within the
+    // noise, `unexplained` when the gate found structure that no candidate
+    // could be accepted for.
     let verdict = if !trace.ambiguous_between.is_empty() {
         Verdict::Ambiguous
-    } else if cur.accepted.is_empty() {
-        Verdict::None
-    } else {
+    } else if !cur.accepted.is_empty() {
         Verdict::Accepted
+    } else if trace.gates.first().is_some_and(|g| g.structure) {
+        Verdict::Unexplained
+    } else {
+        Verdict::None
+    };
+    // The rejected candidate matters for the verdict only when the loop
+    // stopped at it.
+    let rejected = if trace.ambiguous_between.is_empty() {
+        trace.rejected.take()
+    } else {
+        None
     };
     let gap = [
         rms_of(&resid_before, &split.train),
@@ -594,6 +668,7 @@ pub fn analyse(p: &Problem, seed: u64) -> Result<Analysis, Error> {
         ambiguous_between: trace.ambiguous_between,
         discriminating_measurement: trace.discriminating_measurement,
         stop_reason,
+        rejected,
         base_params: cur.model.params_of(0, &cur.fit),
         steps: trace.steps,
         gates: trace.gates,

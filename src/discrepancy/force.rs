@@ -10,6 +10,7 @@
 //! unloaded readings hold the zero's drift since the session's first.
 
 use super::{Effect, Kind, ParamSpec, Problem, Run};
+use crate::force::CalPoint;
 use crate::force::files::read_cal;
 use crate::positioner::files::{FileError, column, err, next_record, number, open_csv};
 
@@ -42,9 +43,29 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
     // Sessions with unloaded readings at two or more times: zero drift
     // shows in them directly, load creep cannot.
     let mut zero_checked = vec![false; runs.len()];
-    for (ri, r) in runs.iter().enumerate() {
-        let pts = read_cal(&r.path)?;
-        let t = read_times(&r.path)?;
+    let sessions: Vec<(Vec<CalPoint>, Vec<f64>)> = runs
+        .iter()
+        .map(|r| Ok((read_cal(&r.path)?, read_times(&r.path)?)))
+        .collect::<Result<_, FileError>>()?;
+    // One clock when every session starts after the one before it ended:
+    // the time stamps continue from file to file.
+    let continuing = sessions.len() > 1
+        && sessions
+            .windows(2)
+            .all(|w| match (w[0].1.last(), w[1].1.first()) {
+                (Some(end), Some(start)) => start > end,
+                _ => false,
+            });
+    let t_first = sessions
+        .first()
+        .and_then(|s| s.1.first().copied())
+        .unwrap_or(0.0);
+    // The zero drift of the unloaded readings in two clocks: since the
+    // session's own first reading (each session zeroed at its start), and
+    // since the dataset's first reading (one zero for all, on a clock that
+    // continues). Loaded readings count from their own zero either way.
+    let mut drift_dataset: Vec<Vec<f64>> = vec![Vec::new(); 2];
+    for (ri, (r, (pts, t))) in runs.iter().zip(&sessions).enumerate() {
         if !pts.iter().any(|p| p.fz_n != 0.0 || p.fx_n != 0.0) {
             return Err(err(&r.path, 1, "mass_g", "no loaded readings"));
         }
@@ -65,18 +86,18 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
             .count();
         zero_checked[ri] = unloaded >= 2;
         let mut t_zero = t0;
-        let drift: Vec<f64> = pts
+        let (drift, drift_all): (Vec<f64>, Vec<f64>) = pts
             .iter()
-            .zip(&t)
+            .zip(t)
             .map(|(p, &ti)| {
                 if p.fz_n == 0.0 && p.fx_n == 0.0 {
                     t_zero = ti;
-                    ti - t0
+                    (ti - t0, ti - t_first)
                 } else {
-                    ti - t_zero
+                    (ti - t_zero, ti - t_zero)
                 }
             })
-            .collect();
+            .unzip();
         for out in [0usize, 1] {
             let mut groups: Vec<(String, Vec<(f64, usize)>)> = Vec::new();
             // Readings of one load held on, in time order.
@@ -119,6 +140,8 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
                 c[1].push(if n { 0.0 } else { fx });
                 c[2].push(if n { drift[k] } else { 0.0 });
                 c[3].push(if n { 0.0 } else { drift[k] });
+                drift_dataset[0].push(if n { drift_all[k] } else { 0.0 });
+                drift_dataset[1].push(if n { 0.0 } else { drift_all[k] });
                 c[4].push(if n { other } else { 0.0 });
                 c[5].push(if n { 0.0 } else { other });
                 c[6].push(if n { own * pos } else { 0.0 });
@@ -147,6 +170,36 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
             }
         }
     }
+    let held = super::heldout_runs(runs.len());
+    let clock = if continuing {
+        // Zeroed once or at every session? The training sessions say: the
+        // base model with the drift in either clock, fitted to them, the
+        // better fit kept (the same number of parameters, so the residual
+        // decides). With a single training session the two are the same
+        // and one zero for the whole log is assumed.
+        let train: Vec<usize> = (0..y.len())
+            .filter(|&i| !held.contains(&run_of[i]))
+            .collect();
+        let rss = |d: &[Vec<f64>]| {
+            let cols: Vec<&[f64]> = [&c[0], &c[1], &d[0], &d[1]]
+                .into_iter()
+                .map(Vec::as_slice)
+                .filter(|col| col.iter().any(|&x| x != 0.0))
+                .collect();
+            super::lstsq(&cols, &y, &train).map_or(f64::INFINITY, |f| f.rss)
+        };
+        let per_session = rss(&c[2..4]);
+        let one_zero = rss(&drift_dataset);
+        if one_zero <= per_session {
+            c[2] = std::mem::take(&mut drift_dataset[0]);
+            c[3] = std::mem::take(&mut drift_dataset[1]);
+            DriftClock::Dataset
+        } else {
+            DriftClock::ZeroedEachSession
+        }
+    } else {
+        DriftClock::Session
+    };
     let mut c = c.into_iter();
     let mut next = || c.next().unwrap_or_default();
     let p = |name, lo, hi| ParamSpec {
@@ -158,7 +211,6 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
     // be a wiring fault, not an effect; a zero drifting by 1 µV/s would
     // drift by the full 50 g signal within a minute; creep of 0.2 µV/(N·s)
     // would add 40 % of the sensitivity within a minute under load.
-    let held = super::heldout_runs(runs.len());
     let discriminated = (0..runs.len()).any(|r| !held.contains(&r) && zero_checked[r]);
     let mut p = Problem {
         kind: Kind::Force,
@@ -181,7 +233,7 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
         candidates: vec![
             Effect {
                 name: "zero_drift",
-                signature: "unloaded readings drifting with time, loaded ones with time since their zero",
+                signature: clock.signature(),
                 params: vec![
                     p("normal_uv_per_s", -1.0, 1.0),
                     p("shear_uv_per_s", -1.0, 1.0),
@@ -231,6 +283,7 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
         display: None,
         physical_params: Vec::new(),
         conditional: Vec::new(),
+        assumptions: vec![clock.assumption().to_string()],
     };
     // A column that is zero everywhere (no shear loads, no holds) has no
     // parameter the data can determine: drop it with its parameter.
@@ -247,4 +300,45 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
     }
     p.candidates.retain(|e| !e.columns.is_empty());
     Ok(p)
+}
+
+/// The clock the zero drift is measured in, as the sessions' time stamps
+/// and the training fit say.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum DriftClock {
+    /// Each session's clock starts again: each session is zeroed at its
+    /// first reading.
+    Session,
+    /// The time stamps continue from session to session and the bridges
+    /// were not zeroed again: one zero, the dataset's first reading.
+    Dataset,
+    /// The time stamps continue, but each session was zeroed at its start.
+    ZeroedEachSession,
+}
+
+impl DriftClock {
+    fn signature(self) -> &'static str {
+        match self {
+            DriftClock::Session | DriftClock::ZeroedEachSession => {
+                "unloaded readings drifting with the time since their session's first reading, loaded ones with the time since their zero"
+            }
+            DriftClock::Dataset => {
+                "unloaded readings drifting with the time since the dataset's first reading (one zero for every session), loaded ones with the time since their zero"
+            }
+        }
+    }
+
+    fn assumption(self) -> &'static str {
+        match self {
+            DriftClock::Session => {
+                "each session's clock starts again, so each session is taken as zeroed at its first reading: an unloaded reading holds the drift since then"
+            }
+            DriftClock::Dataset => {
+                "the time stamps continue from session to session and the training sessions fit best with one zero for all: the bridges were not zeroed again, and an unloaded reading holds the drift since the dataset's first reading"
+            }
+            DriftClock::ZeroedEachSession => {
+                "the time stamps continue from session to session, but the training sessions fit best with each session zeroed at its first reading: an unloaded reading holds the drift since its session's first"
+            }
+        }
+    }
 }

@@ -32,8 +32,8 @@ pub mod report;
 pub mod synth;
 
 pub use analyse::{
-    Accepted, Analysis, Estimate, MIN_DELTA_BIC, MIN_HELDOUT_REDUCTION, RUNNER_UP_MARGIN, Scored,
-    Verdict, analyse, heldout_runs,
+    Accepted, Analysis, Estimate, MIN_DELTA_BIC, MIN_HELDOUT_REDUCTION, RUNNER_UP_MARGIN, Rejected,
+    Scored, Verdict, analyse, heldout_runs,
 };
 pub use dataset::{Dataset, Kind, Run, load_dataset};
 pub use error::Error;

@@ -201,6 +201,7 @@ pub fn problem(runs: &[Run]) -> Result<Problem, FileError> {
         display: None,
         physical_params: Vec::new(),
         conditional: Vec::new(),
+        assumptions: Vec::new(),
     })
 }
 

@@ -106,6 +106,9 @@ pub struct Problem {
     pub physical_params: Vec<(&'static str, &'static str, f64, f64)>,
     /// Candidates whose columns change once another effect is accepted.
     pub conditional: Vec<Conditional>,
+    /// What the problem assumed about the data that the report must say
+    /// (e.g. which clock a drift is measured in).
+    pub assumptions: Vec<String>,
 }
 
 impl Problem {

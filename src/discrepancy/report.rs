@@ -34,6 +34,15 @@ pub fn json(p: &Problem, a: &Analysis) -> Value {
             "heldout_reduction_ci95": [x.reduction_ci95.0, x.reduction_ci95.1],
         })).collect::<Vec<_>>(),
         "runner_up": a.runner_up.map(|(e, d)| json!({"effect": e, "delta_bic": d})),
+        "rejected": a.rejected.as_ref().map(|r| json!({
+            "effect": r.effect,
+            "delta_bic": r.delta_bic,
+            "physical": r.physical,
+            "heldout_reduction": r.heldout.map(|h| h.0),
+            "heldout_reduction_ci95": r.heldout.map(|h| [h.1.0, h.1.1]),
+            "reason": r.reason,
+        })),
+        "assumptions": p.assumptions,
         "ambiguous_between": a.ambiguous_between,
         "discriminating_measurement": a.discriminating_measurement,
         "base_parameters": params_json(&a.base_params),
@@ -357,13 +366,41 @@ pub fn markdown(
 ) -> String {
     let mut s = String::new();
     let u = p.unit;
-    let verdict = match a.verdict {
-        Verdict::Accepted => "accepted",
-        Verdict::Ambiguous => "ambiguous",
-        Verdict::None => "none",
-    };
+    let verdict = a.verdict.name();
     let _ = writeln!(s, "# Discrepancy report: {}\n", p.kind.name());
     let _ = writeln!(s, "**Verdict: {verdict}.** Stopped: {}.\n", a.stop_reason);
+    match a.verdict {
+        Verdict::None => {
+            let _ = writeln!(
+                s,
+                "The base model fits within the noise: the residuals show no structure beyond it.\n"
+            );
+        }
+        Verdict::Unexplained => {
+            let _ = writeln!(
+                s,
+                "The residuals show structure beyond the noise, but no candidate effect explains it well enough to be accepted: something the candidates do not describe is at work, or the data cannot pin it down.\n"
+            );
+        }
+        _ => {}
+    }
+    if let Some(r) = &a.rejected {
+        let _ = writeln!(
+            s,
+            "Best candidate not accepted: `{}` (ΔBIC {:.1}{}): {}.\n",
+            r.effect,
+            r.delta_bic,
+            if r.physical {
+                ""
+            } else {
+                ", parameters outside their physical range"
+            },
+            r.reason
+        );
+    }
+    for note in &p.assumptions {
+        let _ = writeln!(s, "Assumed: {note}.\n");
+    }
     let _ = writeln!(s, "## Data\n\n| run | protocol | role |\n|---|---|---|");
     for (i, r) in d.runs.iter().enumerate() {
         let role = if a.heldout_runs.contains(&i) {

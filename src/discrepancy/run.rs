@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::analyse::{Verdict, analyse};
+use super::analyse::analyse;
 use super::dataset::{Kind, load_dataset};
 use super::error::Error;
 use super::problem::problem;
@@ -27,11 +27,7 @@ pub fn run_cmd(dataset: &Path, out: &Path, seed: u64) -> Result<String, Error> {
     Ok(format!(
         "{}: verdict {}{}; report in {}",
         d.kind.name(),
-        match a.verdict {
-            Verdict::Accepted => "accepted",
-            Verdict::Ambiguous => "ambiguous",
-            Verdict::None => "none",
-        },
+        a.verdict.name(),
         if a.accepted.is_empty() {
             String::new()
         } else {

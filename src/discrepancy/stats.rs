@@ -6,6 +6,7 @@
 use nalgebra::{DMatrix, DVector};
 use rand::Rng;
 use rand::rngs::StdRng;
+use statrs::distribution::{ChiSquared, ContinuousCDF};
 
 use super::problem::Problem;
 
@@ -45,7 +46,11 @@ impl Fit {
 }
 
 /// Least squares of `y` on `cols` over `rows`, with standard errors
-/// s²(XᵀX)⁻¹. `None` when the columns are collinear on those rows.
+/// s²(XᵀX)⁻¹, by the singular value decomposition of the design matrix
+/// (nalgebra) with its columns scaled to unit length. `None` when the
+/// columns are collinear on those rows: a zero column, or a scaled
+/// (XᵀX)⁻¹ with a diagonal entry above 10¹⁰ (a condition number of X
+/// beyond 10⁵).
 pub fn lstsq(cols: &[&[f64]], y: &[f64], rows: &[usize]) -> Option<Fit> {
     let p = cols.len();
     if p == 0 {
@@ -56,37 +61,35 @@ pub fn lstsq(cols: &[&[f64]], y: &[f64], rows: &[usize]) -> Option<Fit> {
             n: rows.len(),
         });
     }
-    let mut g = DMatrix::<f64>::zeros(p, p);
-    let mut h = DVector::<f64>::zeros(p);
-    for &i in rows {
-        for a in 0..p {
-            let xa = cols[a][i];
-            if xa == 0.0 {
-                continue;
-            }
-            h[a] += xa * y[i];
-            for b in a..p {
-                g[(a, b)] += xa * cols[b][i];
-            }
-        }
+    if rows.len() < p {
+        return None;
     }
-    for a in 0..p {
-        for b in 0..a {
-            g[(a, b)] = g[(b, a)];
-        }
-    }
-    // Scale to unit diagonal so the conditioning check means something.
-    let d: Vec<f64> = (0..p).map(|a| g[(a, a)].sqrt()).collect();
+    let d: Vec<f64> = cols
+        .iter()
+        .map(|c| rows.iter().map(|&i| c[i] * c[i]).sum::<f64>().sqrt())
+        .collect();
     if d.iter().any(|&x| x <= 0.0 || !x.is_finite()) {
         return None;
     }
-    let gs = DMatrix::from_fn(p, p, |a, b| g[(a, b)] / (d[a] * d[b]));
-    let inv = gs.try_inverse()?;
+    let x = DMatrix::from_fn(rows.len(), p, |r, a| cols[a][rows[r]] / d[a]);
+    let yv = DVector::from_iterator(rows.len(), rows.iter().map(|&i| y[i]));
+    let svd = x.svd(true, true);
+    let (u, vt) = (svd.u.as_ref()?, svd.v_t.as_ref()?);
+    let sv = &svd.singular_values;
+    // (XᵀX)⁻¹ = V Σ⁻² Vᵀ of the scaled columns.
+    let inv = DMatrix::from_fn(p, p, |a, b| {
+        (0..p)
+            .map(|k| vt[(k, a)] * vt[(k, b)] / (sv[k] * sv[k]))
+            .sum::<f64>()
+    });
     if inv.iter().any(|x| !x.is_finite()) || inv.diagonal().max() > 1e10 {
         return None;
     }
-    let inv = DMatrix::from_fn(p, p, |a, b| inv[(a, b)] / (d[a] * d[b]));
-    let beta = &inv * &h;
+    // β = V Σ⁻¹ Uᵀ y, then undo the scaling.
+    let uty = u.transpose() * &yv;
+    let beta: Vec<f64> = (0..p)
+        .map(|a| (0..p).map(|k| vt[(k, a)] * uty[k] / sv[k]).sum::<f64>() / d[a])
+        .collect();
     let rss: f64 = rows
         .iter()
         .map(|&i| {
@@ -97,8 +100,10 @@ pub fn lstsq(cols: &[&[f64]], y: &[f64], rows: &[usize]) -> Option<Fit> {
     let dof = (rows.len() as f64 - p as f64).max(1.0);
     let s2 = rss / dof;
     Some(Fit {
-        stderr: (0..p).map(|a| (s2 * inv[(a, a)]).max(0.0).sqrt()).collect(),
-        beta: beta.iter().copied().collect(),
+        stderr: (0..p)
+            .map(|a| (s2 * inv[(a, a)]).max(0.0).sqrt() / d[a])
+            .collect(),
+        beta,
         rss,
         n: rows.len(),
     })
@@ -194,7 +199,7 @@ pub(super) fn gate(r: &[f64], p: &Problem, train: &[bool], rng: &mut StdRng) -> 
 
 /// The noise gate when every residual is in units of its known noise:
 /// structure when Σr² on the training rows exceeds the 99th percentile of
-/// χ² with that many degrees of freedom (Wilson–Hilferty). With groups of
+/// χ² with that many degrees of freedom. With groups of
 /// replicates each training group counts once, as n·(mean residual)², one
 /// degree of freedom.
 fn chi2_gate(r: &[f64], train: &[bool], groups: &[Vec<usize>]) -> Gate {
@@ -211,10 +216,8 @@ fn chi2_gate(r: &[f64], train: &[bool], groups: &[Vec<usize>]) -> Gate {
         (terms.len(), terms.iter().sum())
     };
     let k = k.max(1) as f64;
-    let q99 = chi2_quantile(k, 2.326);
-    // Upper tail of χ²_k at chi2, by the same approximation.
-    let z = ((chi2 / k).cbrt() - (1.0 - 2.0 / (9.0 * k))) / (2.0 / (9.0 * k)).sqrt();
-    let p_value = 0.5 * erfc(z / std::f64::consts::SQRT_2);
+    let q99 = chi2_quantile(k, 0.99);
+    let p_value = chi2_sf(k, chi2);
     Gate {
         noise: 1.0,
         rms: rms_of(r, &rows),
@@ -224,23 +227,15 @@ fn chi2_gate(r: &[f64], train: &[bool], groups: &[Vec<usize>]) -> Gate {
     }
 }
 
-/// Quantile of χ² with `k` degrees of freedom at the standard normal
-/// quantile `z` (Wilson–Hilferty): 2.326 for the 99th percentile, 1.645
-/// for the 95th.
-pub(super) fn chi2_quantile(k: f64, z: f64) -> f64 {
-    k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3)
+/// Quantile of χ² with `k` degrees of freedom at probability `p` (0.99
+/// for the 99th percentile), from statrs.
+pub(super) fn chi2_quantile(k: f64, p: f64) -> f64 {
+    ChiSquared::new(k).map_or(f64::NAN, |d| d.inverse_cdf(p))
 }
 
-/// Complementary error function (Abramowitz–Stegun 7.1.26, |error| <
-/// 1.5e-7), enough for a gate's p-value.
-fn erfc(x: f64) -> f64 {
-    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
-    let poly = t
-        * (0.254_829_592
-            + t * (-0.284_496_736
-                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
-    let e = poly * (-x * x).exp();
-    if x >= 0.0 { e } else { 2.0 - e }
+/// Upper tail P(χ²_k > x), from statrs.
+pub(super) fn chi2_sf(k: f64, x: f64) -> f64 {
+    ChiSquared::new(k).map_or(f64::NAN, |d| d.sf(x))
 }
 
 /// The 95 % interval of the held-out RMS reduction from `before` to
@@ -314,5 +309,50 @@ mod tests {
         assert!((f.beta[1] - 0.5).abs() < 1e-3, "{:?}", f.beta);
         assert!(f.stderr[1] > 0.0 && f.stderr[1] < 1e-2);
         assert!(lstsq(&[&x, &x], &y, &rows).is_none(), "collinear");
+    }
+
+    #[test]
+    fn chi2_quantiles_and_tails_match_the_published_tables() {
+        // Upper percentage points of χ² (NIST/SEMATECH e-Handbook of
+        // Statistical Methods, 1.3.6.7.4; Abramowitz & Stegun Table 26.8),
+        // to the tables' three decimals.
+        for (k, p, q) in [
+            (1.0, 0.95, 3.841),
+            (1.0, 0.99, 6.635),
+            (2.0, 0.99, 9.210),
+            (5.0, 0.95, 11.070),
+            (8.0, 0.99, 20.090),
+            (10.0, 0.99, 23.209),
+            (30.0, 0.95, 43.773),
+            (100.0, 0.99, 135.807),
+        ] {
+            let got = chi2_quantile(k, p);
+            assert!((got - q).abs() < 1.5e-3, "χ²({k}) at {p}: {got} vs {q}");
+            assert!(
+                (chi2_sf(k, q) - (1.0 - p)).abs() < 1e-4,
+                "tail of χ²({k}) at {q}"
+            );
+        }
+        // χ²_2's tail is exp(−x/2) exactly.
+        assert!((chi2_sf(2.0, 3.0) - (-1.5f64).exp()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn lstsq_matches_the_closed_form_of_a_two_column_fit() {
+        // y = a + b x on five points: b = Sxy/Sxx, se(b) = s/√Sxx.
+        let x = [1.0, 2.0, 3.0, 4.0, 5.0];
+        let y = [2.1, 3.9, 6.2, 7.8, 10.1];
+        let one = [1.0; 5];
+        let rows: Vec<usize> = (0..5).collect();
+        let f = lstsq(&[&one, &x], &y, &rows).unwrap();
+        let (mx, my) = (3.0, 30.1 / 5.0);
+        let sxx: f64 = x.iter().map(|v| (v - mx).powi(2)).sum();
+        let sxy: f64 = x.iter().zip(&y).map(|(a, b)| (a - mx) * (b - my)).sum();
+        let b = sxy / sxx;
+        let a = my - b * mx;
+        let rss: f64 = x.iter().zip(&y).map(|(u, v)| (v - a - b * u).powi(2)).sum();
+        assert!((f.beta[1] - b).abs() < 1e-12 && (f.beta[0] - a).abs() < 1e-12);
+        assert!((f.rss - rss).abs() < 1e-12);
+        assert!((f.stderr[1] - (rss / 3.0 / sxx).sqrt()).abs() < 1e-12);
     }
 }

@@ -124,8 +124,28 @@ pub struct ForceTruth {
     pub creep_uv_per_n_s: [f64; 2],
     /// The sessions' protocol.
     pub protocol: ForceProtocol,
+    /// How the sessions' clocks and zeros relate.
+    pub sessions: Sessions,
+    /// Sessions in the dataset (the last third held out).
+    pub runs: usize,
     /// Noise of one combined reading, µV rms.
     pub noise_uv: f64,
+}
+
+/// How a force dataset's sessions share a clock and a zero.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sessions {
+    /// Each session its own clock from 0, zeroed at its first reading:
+    /// the record the calibration sequence writes.
+    Separate,
+    /// One long logging run split into files: the time stamps continue
+    /// from session to session (10 min between them) and the bridges are
+    /// never zeroed again, so an unloaded reading holds the drift since
+    /// the first session's first reading.
+    OneLog,
+    /// The time stamps continue as in [`Sessions::OneLog`], but each
+    /// session is zeroed at its first reading.
+    ContinuingZeroed,
 }
 
 /// How a force dataset's sessions were measured.
@@ -152,12 +172,18 @@ pub fn force(dir: &Path, truth: &ForceTruth, runs: usize, seed: u64) -> std::io:
     let mut rng = StdRng::seed_from_u64(seed);
     let noise = Normal::new(0.0, truth.noise_uv.max(0.0) / 2f64.sqrt()).expect("finite noise");
     let mut entries = Vec::new();
+    // Where the next session's clock starts, on a clock that continues.
+    let mut clock = 0.0;
     for r in 0..runs {
         let name = format!("cal{}.csv", r + 1);
         let mut s = String::from(
             "t_s,mass_g,axis,position,normal_left_uv,normal_right_uv,shear_left_uv,shear_right_uv\n",
         );
-        let mut t = 0.0;
+        let (mut t, drift_from) = match truth.sessions {
+            Sessions::Separate => (0.0, 0.0),
+            Sessions::OneLog => (clock, 0.0),
+            Sessions::ContinuingZeroed => (clock, clock),
+        };
         let mut zero = [0.0; 2];
         // Positions in a session-dependent order, so runs differ.
         let mut positions = [-1.0, 0.0, 1.0];
@@ -172,7 +198,10 @@ pub fn force(dir: &Path, truth: &ForceTruth, runs: usize, seed: u64) -> std::io:
                     truth.creep_uv_per_n_s[0] * fz * t_on,
                     truth.creep_uv_per_n_s[1] * fx * t_on,
                 ];
-                let d = [truth.drift_uv_per_s[0] * t, truth.drift_uv_per_s[1] * t];
+                let d = [
+                    truth.drift_uv_per_s[0] * (t - drift_from),
+                    truth.drift_uv_per_s[1] * (t - drift_from),
+                ];
                 let pos = truth.position_uv_per_n;
                 let n = (truth.normal_uv_per_n + pos[0] * p + pos[1] * p * p) * fz
                     + truth.crosstalk_uv_per_n[0] * fx;
@@ -238,6 +267,7 @@ pub fn force(dir: &Path, truth: &ForceTruth, runs: usize, seed: u64) -> std::io:
             }
         }
         std::fs::write(dir.join(&name), s)?;
+        clock = t + 3600.0;
         entries.push(serde_json::json!({
             "file": name,
             "protocol": match truth.protocol {
@@ -323,6 +353,8 @@ impl Truth {
                 position_uv_per_n: [0.0; 4],
                 creep_uv_per_n_s: [0.0; 2],
                 protocol: ForceProtocol::Steps,
+                sessions: Sessions::Separate,
+                runs: 3,
                 noise_uv: noise,
             })
         }
@@ -362,14 +394,15 @@ impl Truth {
         }
     }
 
-    /// Writes the dataset (3 runs: 2 training, 1 held out).
+    /// Writes the dataset (positioner: 3 runs, 2 training and 1 held out;
+    /// force: `runs` sessions, the last third held out).
     ///
     /// # Errors
     /// I/O errors.
     pub fn write(&self, dir: &Path, seed: u64) -> std::io::Result<()> {
         match self {
             Truth::Positioner(t) => positioner(dir, t, 3, seed),
-            Truth::Force(t) => force(dir, t, 3, seed),
+            Truth::Force(t) => force(dir, t, t.runs, seed),
         }
     }
 }

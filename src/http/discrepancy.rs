@@ -34,7 +34,7 @@ pub struct DiscrepancyRequest {
 
 #[utoipa::path(post, path = "/api/v1/discrepancy", tag = "runs", summary = "Run the discrepancy workflow on a dataset",
     request_body(content = DiscrepancyRequest, description = "The dataset inline, or the ids of stored runs"),
-    responses((status = 200, description = "report.json, with `id` and `report_dir` (under DATA_DIR/discrepancy)", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why (a bad dataset: 422 with file, line and column; an unknown run: 404)", body = ErrorBody)))]
+    responses((status = 200, description = "report.json, with `id` and `report_dir` (under DATA_DIR/discrepancy). `verdict`: `accepted` (effects added), `ambiguous` (two effects explain the residual alike), `none` (the base model fits within the noise), `unexplained` (structure beyond the noise that no candidate could be accepted for; `rejected` names the best candidate and why). `assumptions`: what the kind assumed about the data (e.g. the zero drift's clock)", body = serde_json::Value), (status = 4XX, description = "Refused; the message says why (a bad dataset: 422 with file, line and column; an unknown run: 404)", body = ErrorBody)))]
 async fn discrepancy(
     State(s): State<AppState>,
     body: axum::body::Bytes,

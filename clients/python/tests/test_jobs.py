@@ -161,7 +161,7 @@ def test_a_calibration_session_and_the_discrepancy_workflow_on_its_runs(client: 
 
     report = client.discrepancy(runs=ids, seed=1)
     assert report["kind"] == "force"
-    assert report["verdict"] in ("accepted", "ambiguous", "none")
+    assert report["verdict"] in ("accepted", "ambiguous", "none", "unexplained")
     md = client.discrepancy_file(report["id"], "report.md")
     assert md.startswith("#") and "force" in md.lower()
     again = client.discrepancy_file(report["id"], "report.json")

@@ -214,6 +214,7 @@ pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
                 physical: joint_physical,
             },
         ],
+        assumptions: Vec::new(),
     };
     p.candidates.iter_mut().for_each(refuse_gaps);
     p.conditional

@@ -300,7 +300,7 @@ pub(super) fn replicate_noise(reps: &ReplicateGroups, obs: &[Obs]) -> ReplicateN
         let t = (dof * pooled.ln() - groups.iter().map(|g| g.1 * g.2.ln()).sum::<f64>())
             / (1.0
                 + (groups.iter().map(|g| 1.0 / g.1).sum::<f64>() - 1.0 / dof) / (3.0 * (k - 1.0)));
-        if t > chi2_quantile(k - 1.0, 1.645) {
+        if t > chi2_quantile(k - 1.0, 0.95) {
             for &(c, nu, var) in &groups {
                 if nu >= 3.0 {
                     let scale = nu * (nu - 1.0) / ((nu - 2.0) * (nu + 1.0));
