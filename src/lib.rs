@@ -247,6 +247,7 @@ pub async fn serve_with(
         config,
         max_level_um,
         positioner,
+        discrepancy: Arc::new(tokio::sync::watch::Sender::new(serde_json::Value::Null)),
     };
     let (http_stop, http_stopped) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(http::server::run(

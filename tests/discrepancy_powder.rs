@@ -13,6 +13,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod common;
+
 use recoater::discrepancy::powder::{DemBudget, PowderTruth, synthesize};
 use serde_json::Value;
 
@@ -406,4 +408,132 @@ fn worked_example() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// A long powder run says what it is doing (issue 24): `recoater
+/// discrepancy` prints the DEM runs done, how many there are, how many came
+/// from the cache and an estimate of the time left on standard error; the
+/// daemon sends the same on its live stream for a run started over the
+/// API, then how it ended. Tiny DEM runs (columns at 0.15 of the default
+/// height, one seed) from empty caches, so every run is simulated.
+#[test]
+fn a_powder_run_shows_its_dem_runs_on_the_cli_and_the_live_stream() {
+    let tiny = DemBudget {
+        scale: 0.15,
+        seeds: 1,
+    };
+    let t = PowderTruth {
+        gamma: 0.0,
+        rolling: 0.0,
+        powders: vec!["45-106", "25-63"],
+        replicates: 2,
+        noise_deg: 1.0,
+        realisation: 1,
+        budget: tiny,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    synthesize(&data, &t, 1, Some(&dir.path().join("truth-cache"))).unwrap();
+    // Per condition: the base, the surface-energy and rolling-resistance
+    // grids and the joint grid, one seed each.
+    use recoater::discrepancy::powder::{GAMMA_GRID, JOINT_GAMMA, JOINT_ROLLING, ROLLING_GRID};
+    let total =
+        2 * (1 + GAMMA_GRID.len() + ROLLING_GRID.len() + JOINT_GAMMA.len() * JOINT_ROLLING.len());
+
+    let o = Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .arg("discrepancy")
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.path().join("report"))
+        .env("RECOATER_DEM_CACHE", dir.path().join("cli-cache"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("DEM runs ")).collect();
+    assert!(
+        lines[0].starts_with(&format!("DEM runs 0/{total} (0 from the cache)")),
+        "{err}"
+    );
+    assert!(
+        lines
+            .last()
+            .unwrap()
+            .starts_with(&format!("DEM runs {total}/{total} ")),
+        "{err}"
+    );
+    // A line at every tenth, each with an estimate once a run is done.
+    assert!(lines.len() >= 10, "{err}");
+    assert!(lines[1..].iter().all(|l| l.contains(" left: ")), "{err}");
+    assert!(
+        lines[1].contains("γ/γ0") && lines[1].contains("seed 1"),
+        "{err}"
+    );
+    // Again: everything from the cache, said so.
+    let again = Command::new(env!("CARGO_BIN_EXE_recoater"))
+        .arg("discrepancy")
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.path().join("report2"))
+        .env("RECOATER_DEM_CACHE", dir.path().join("cli-cache"))
+        .output()
+        .unwrap();
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains(&format!(
+            "DEM runs {total}/{total} ({total} from the cache)"
+        )),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+
+    // Over the API, from an empty cache of the daemon's own.
+    let d = common::Daemon::start_with_dem_cache(
+        &common::default_config(),
+        &dir.path().join("daemon"),
+        5.0,
+        &dir.path().join("daemon-cache"),
+    );
+    let url = d.url("/api/v1/stream").replace("http://", "ws://");
+    let (mut ws, _) = tungstenite::connect(url).expect("websocket");
+    let body = serde_json::json!({ "dataset": recoater::discrepancy::read_inline(&data).unwrap() });
+    let base = d.base.clone();
+    let post = std::thread::spawn(move || {
+        reqwest::blocking::Client::builder()
+            .timeout(std::time::Duration::from_secs(600))
+            .build()
+            .unwrap()
+            .post(format!("{base}/api/v1/discrepancy"))
+            .json(&body)
+            .send()
+            .unwrap()
+    });
+    let mut seen = Vec::new();
+    let end = loop {
+        let msg = match ws.read().expect("stream open") {
+            tungstenite::Message::Text(t) => serde_json::from_str::<Value>(&t).unwrap(),
+            _ => continue,
+        };
+        if msg["type"] != "discrepancy" {
+            continue;
+        }
+        let p = msg["progress"].clone();
+        if p["state"] != "running" {
+            break p;
+        }
+        if let Some(done) = p["dem"]["done"].as_u64() {
+            assert_eq!(p["dem"]["total"], total, "{p}");
+            seen.push(done);
+        }
+    };
+    let r = post.join().unwrap();
+    assert_eq!(r.status(), 200);
+    let report: Value = r.json().unwrap();
+    assert_eq!(end["state"], "done", "{end}");
+    assert_eq!(end["id"], report["id"]);
+    assert_eq!(end["verdict"], report["verdict"]);
+    // The DEM runs as they finished (a slow reader may skip some), never
+    // going back, up to the last.
+    assert!(seen.len() >= 3, "{seen:?}");
+    assert!(seen.windows(2).all(|w| w[0] <= w[1]), "{seen:?}");
+    assert_eq!(*seen.last().unwrap(), total as u64, "{seen:?}");
 }

@@ -377,6 +377,7 @@ function connectStream() {
     if (msg.type === "status") renderStatus(msg.status);
     else if (msg.type === "samples") live.add(msg);
     else if (msg.type === "sequence" && !$("#tab-calibration").hidden) loadCalibration().catch(() => {});
+    else if (msg.type === "discrepancy") renderDiscrepancyProgress(msg.progress);
     else if (msg.type === "layer" && !$("#tab-prints").hidden) {
       if (prints.id === null || msg.print_id === prints.id) {
         prints.id = msg.print_id;
@@ -929,6 +930,25 @@ function renderReport(r) {
   const where = el("ul");
   for (const w of r.where) where.append(el("li", {}, `${w.run}: ${w.region} (${fmt(w.residual, 3)})`));
   box.append(el("p", {}, "Where the base model disagrees most:"), where);
+}
+
+// A discrepancy run's progress from the live stream (whoever started it):
+// its DEM runs as they finish, then how it ended.
+function renderDiscrepancyProgress(p) {
+  const line = $("#disc-progress");
+  if (!p) return;
+  line.hidden = false;
+  if (p.state === "running" && p.dem) {
+    const d = p.dem;
+    const eta = d.eta_s == null ? "" : `, about ${Math.round(d.eta_s)} s left`;
+    line.textContent = `Discrepancy run ${p.run}: DEM runs ${d.done}/${d.total} (${d.cached} from the cache)${eta} · ${d.current}`;
+  } else if (p.state === "running") {
+    line.textContent = `Discrepancy run ${p.run}: running…`;
+  } else if (p.state === "done") {
+    line.textContent = `Discrepancy run ${p.run}: done, verdict ${p.verdict} (report ${p.id}).`;
+  } else if (p.state === "failed") {
+    line.textContent = `Discrepancy run ${p.run} failed: ${p.error}`;
+  }
 }
 
 function setupDiscrepancy() {

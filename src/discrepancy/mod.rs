@@ -37,6 +37,8 @@ pub use analyse::{
 };
 pub use dataset::{Dataset, Kind, Run, load_dataset};
 pub use error::Error;
-pub use problem::{Conditional, Confusion, Effect, ParamSpec, PlotUnits, Problem, problem};
-pub use run::{RunsError, dataset_from_runs, read_inline, run_cmd, run_inline};
+pub use problem::{
+    Conditional, Confusion, Effect, ParamSpec, PlotUnits, Problem, Progress, problem, problem_with,
+};
+pub use run::{RunsError, dataset_from_runs, read_inline, run_cmd, run_cmd_with, run_inline};
 pub use stats::{BOOTSTRAP, Fit, GATE_P, GATE_SHUFFLES, Gate, lstsq};

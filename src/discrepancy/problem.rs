@@ -141,9 +141,40 @@ pub struct PlotUnits {
 /// # Errors
 /// [`FileError`] for a malformed run file.
 pub fn problem(d: &Dataset) -> Result<Problem, FileError> {
+    problem_with(d, &|_| {})
+}
+
+/// Where the slow part of building a problem is: the powder kind's DEM
+/// runs (the other kinds report nothing).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Progress {
+    /// DEM runs finished (from the cache or simulated).
+    pub done: usize,
+    /// DEM runs the dataset needs.
+    pub total: usize,
+    /// Of `total`, how many were in the cache.
+    pub cached: usize,
+    /// The run just finished (condition, surface energy, rolling
+    /// resistance, seed), or what starts.
+    pub current: String,
+    /// Seconds since the runs began.
+    pub elapsed_s: f64,
+    /// Estimated seconds to the last run, from the pace so far.
+    pub eta_s: Option<f64>,
+}
+
+/// [`problem`], telling `progress` how far it is (called from the DEM's
+/// worker threads, after each run).
+///
+/// # Errors
+/// [`FileError`] for a malformed run file.
+pub fn problem_with(
+    d: &Dataset,
+    progress: &(dyn Fn(&Progress) + Sync),
+) -> Result<Problem, FileError> {
     match d.kind {
         Kind::Positioner => positioner::problem(&d.runs),
         Kind::Force => force::problem(&d.runs),
-        Kind::Powder => powder::problem(&d.runs, &d.dem),
+        Kind::Powder => powder::problem(&d.runs, &d.dem, progress),
     }
 }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use super::analyse::analyse;
 use super::dataset::{Kind, load_dataset};
 use super::error::Error;
-use super::problem::problem;
+use super::problem::{Progress, problem_with};
 use super::report;
 use crate::positioner::files::err;
 
@@ -19,8 +19,22 @@ use crate::positioner::files::err;
 /// and column), or anything else that stops it (an unfittable base model,
 /// no font, I/O).
 pub fn run_cmd(dataset: &Path, out: &Path, seed: u64) -> Result<String, Error> {
+    run_cmd_with(dataset, out, seed, &|_| {})
+}
+
+/// [`run_cmd`], telling `progress` how the slow part (a powder dataset's
+/// DEM runs) goes.
+///
+/// # Errors
+/// As [`run_cmd`].
+pub fn run_cmd_with(
+    dataset: &Path,
+    out: &Path,
+    seed: u64,
+    progress: &(dyn Fn(&Progress) + Sync),
+) -> Result<String, Error> {
     let d = load_dataset(dataset)?;
-    let p = problem(&d)?;
+    let p = problem_with(&d, progress)?;
     let a = analyse(&p, seed)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     report::write(&d, &p, &a, out)?;
@@ -70,6 +84,7 @@ pub fn run_inline(
     root: &Path,
     dataset: &serde_json::Value,
     seed: u64,
+    progress: &(dyn Fn(&Progress) + Sync),
 ) -> Result<serde_json::Value, Error> {
     let bad = Error::BadInput;
     let runs = dataset["runs"]
@@ -99,7 +114,7 @@ pub fn run_inline(
     let dir = root.join(&id);
     std::fs::create_dir_all(root).map_err(|e| Error::io(root, e))?;
     std::fs::create_dir(&dir).map_err(|e| Error::io(&dir, e))?;
-    let out = stage_and_run(&dir, runs, &dataset["kind"], seed);
+    let out = stage_and_run(&dir, runs, dataset, seed, progress);
     if out.is_err() {
         // A refused dataset (or a failed run) leaves no report directory.
         if let Err(e) = std::fs::remove_dir_all(&dir) {
@@ -117,8 +132,9 @@ pub fn run_inline(
 fn stage_and_run(
     dir: &Path,
     runs: &[serde_json::Value],
-    kind: &serde_json::Value,
+    dataset: &serde_json::Value,
     seed: u64,
+    progress: &(dyn Fn(&Progress) + Sync),
 ) -> Result<serde_json::Value, Error> {
     let data = dir.join("data");
     std::fs::create_dir_all(&data).map_err(|e| Error::io(&data, e))?;
@@ -132,11 +148,15 @@ fn stage_and_run(
             serde_json::json!({"file": name, "protocol": r["protocol"].as_str().unwrap_or("")}),
         );
     }
-    let d = serde_json::json!({"kind": kind, "runs": listed});
+    let mut d = serde_json::json!({"kind": dataset["kind"], "runs": listed});
+    // A powder dataset's DEM size goes with it (checked when it is loaded).
+    if let Some(dem) = dataset.get("dem").filter(|v| !v.is_null()) {
+        d["dem"] = dem.clone();
+    }
     let text = serde_json::to_string_pretty(&d)?;
     std::fs::write(data.join("dataset.json"), text).map_err(Error::io_bare)?;
     let out = dir.join("report");
-    run_cmd(&data, &out, seed)?;
+    run_cmd_with(&data, &out, seed, progress)?;
     let text = std::fs::read_to_string(out.join("report.json")).map_err(Error::io_bare)?;
     Ok(serde_json::from_str(&text)?)
 }
@@ -157,7 +177,11 @@ pub fn read_inline(dir: &Path) -> Result<serde_json::Value, Error> {
             Ok(serde_json::json!({"file": r.name, "protocol": r.protocol, "content": content}))
         })
         .collect::<Result<_, Error>>()?;
-    Ok(serde_json::json!({"kind": d.kind.name(), "runs": runs}))
+    let mut v = serde_json::json!({"kind": d.kind.name(), "runs": runs});
+    if d.kind == Kind::Powder {
+        v["dem"] = serde_json::to_value(d.dem)?;
+    }
+    Ok(v)
 }
 
 /// Why stored runs cannot become a dataset.

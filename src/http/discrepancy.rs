@@ -70,12 +70,30 @@ async fn discrepancy(
         }
     };
     let root = s.runs.data_dir().join("discrepancy");
-    // The fit is CPU work of up to seconds: off the async workers.
+    // Each run on the live stream by a number of its own (the report's id
+    // comes only at the end): its DEM runs as they finish, then how it
+    // ended.
+    let run = NEXT_RUN.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let progress = Arc::clone(&s.discrepancy);
+    progress.send_replace(serde_json::json!({"run": run, "state": "running"}));
+    // The fit is CPU work of seconds (a powder dataset's DEM runs: minutes
+    // or more): off the async workers.
+    let tx = Arc::clone(&progress);
     let r = tokio::task::spawn_blocking(move || {
-        crate::discrepancy::run_inline(&root, &dataset, req.seed)
+        crate::discrepancy::run_inline(&root, &dataset, req.seed, &|p| {
+            let mut v = serde_json::json!({"run": run, "state": "running"});
+            v["dem"] = serde_json::to_value(p).unwrap_or_default();
+            tx.send_replace(v);
+        })
     })
     .await
     .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    progress.send_replace(match &r {
+        Ok(report) => serde_json::json!({
+            "run": run, "state": "done", "id": report["id"], "verdict": report["verdict"],
+        }),
+        Err(e) => serde_json::json!({"run": run, "state": "failed", "error": e.to_string()}),
+    });
     r.map(Json).map_err(|e| {
         let status = if e.is_bad_input() {
             StatusCode::UNPROCESSABLE_ENTITY
@@ -85,6 +103,9 @@ async fn discrepancy(
         ApiError::new(status, e.to_string())
     })
 }
+
+/// The number of the next discrepancy run on the live stream.
+static NEXT_RUN: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
 
 #[utoipa::path(get, path = "/api/v1/discrepancy/{id}/{file}", tag = "runs", summary = "A file of a discrepancy report",
     params(("id" = String, Path, description = "The report's `id`"), ("file" = String, Path, description = "`report.json`, `report.md` or `fit.svg`")),

@@ -50,6 +50,9 @@ pub struct AppState {
     pub max_level_um: f64,
     /// The positioner model in use (fixed for the daemon's life).
     pub positioner: Arc<crate::positioner::PositionerModel>,
+    /// The progress of the latest discrepancy run started over the API
+    /// (null before the first), sent on the live stream.
+    pub discrepancy: Arc<tokio::sync::watch::Sender<serde_json::Value>>,
 }
 
 /// The OpenAPI document's frame; the paths come from the handlers.

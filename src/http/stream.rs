@@ -12,7 +12,7 @@ pub(super) fn routes() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(upgrade))
 }
 
-#[utoipa::path(get, path = "/api/v1/stream", tag = "runs", summary = "Live stream (WebSocket): status changes, samples, sequence progress, judged print layers",
+#[utoipa::path(get, path = "/api/v1/stream", tag = "runs", summary = "Live stream (WebSocket): status changes, samples, sequence progress, judged print layers, discrepancy progress",
     responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 4XX, description = "Refused; the message says why", body = ErrorBody)))]
 pub(super) async fn upgrade(State(s): State<AppState>, ws: WebSocketUpgrade) -> Response {
     let Ok(permit) = STREAMS.try_acquire() else {
@@ -76,6 +76,8 @@ async fn serve(mut socket: WebSocket, s: AppState) {
     let mut sequences = s.jobs.watch_sequences();
     sequences.mark_unchanged();
     let mut layers = s.jobs.subscribe_layers();
+    let mut discrepancy = s.discrepancy.subscribe();
+    discrepancy.mark_unchanged();
     let mut send_status = true;
     loop {
         if send_status {
@@ -100,6 +102,16 @@ async fn serve(mut socket: WebSocket, s: AppState) {
                 }
                 let p = sequences.borrow_and_update().clone();
                 let msg = json!({ "type": "sequence", "sequence": p }).to_string();
+                if socket.send(Message::Text(msg.into())).await.is_err() {
+                    return;
+                }
+            }
+            changed = discrepancy.changed() => {
+                if changed.is_err() {
+                    return;
+                }
+                let p = discrepancy.borrow_and_update().clone();
+                let msg = json!({ "type": "discrepancy", "progress": p }).to_string();
                 if socket.send(Message::Text(msg.into())).await.is_err() {
                     return;
                 }

@@ -11,6 +11,7 @@ use dem::{RecoatParams, ReposeParams, SizeSpec, run_recoat, run_repose};
 use serde::{Deserialize, Serialize};
 
 use super::observations::{Condition, Metric};
+use crate::discrepancy::Progress;
 
 /// Surface energies over γ0 the DEM is run at for `cohesion`.
 pub const GAMMA_GRID: [f64; 5] = [0.25, 0.5, 1.0, 2.0, 4.0];
@@ -156,18 +157,40 @@ impl Cache {
     }
 }
 
-/// Runs every (condition, γ, μ_r, seed) job not cached, on all cores.
+/// Runs every (condition, γ, μ_r, seed) job not cached, on all cores,
+/// telling `progress` after each.
 pub(super) fn run_all(
     jobs: &[(usize, f64, f64, u64)],
     conds: &[Condition],
     b: &DemBudget,
     cache: &Cache,
+    progress: &(dyn Fn(&Progress) + Sync),
 ) {
     let todo: Vec<&(usize, f64, f64, u64)> = jobs
         .iter()
         .filter(|(c, g, r, s)| cache.get(&Cache::key(&conds[*c], *g, *r, *s, b)).is_none())
         .collect();
+    let cached = jobs.len() - todo.len();
+    let start = std::time::Instant::now();
+    let report = |done: usize, current: String| {
+        let elapsed_s = start.elapsed().as_secs_f64();
+        let ran = done - cached;
+        let eta_s = (ran > 0).then(|| elapsed_s / ran as f64 * (jobs.len() - done) as f64);
+        progress(&Progress {
+            done,
+            total: jobs.len(),
+            cached,
+            current,
+            elapsed_s,
+            eta_s,
+        });
+    };
+    report(
+        cached,
+        format!("{} DEM runs to simulate, {cached} in the cache", todo.len()),
+    );
     let next = std::sync::atomic::AtomicUsize::new(0);
+    let finished = std::sync::atomic::AtomicUsize::new(cached);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     std::thread::scope(|s| {
         for _ in 0..threads.min(todo.len()) {
@@ -179,6 +202,11 @@ pub(super) fn run_all(
                     };
                     let v = simulate(&conds[c], g, r, seed, b);
                     cache.put(&Cache::key(&conds[c], g, r, seed, b), v);
+                    let done = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                    report(
+                        done,
+                        format!("{}, γ/γ0 {g}, μ_r {r}, seed {seed}", conds[c].label()),
+                    );
                 }
             });
         }
@@ -196,7 +224,11 @@ pub(super) struct DemRuns<'c> {
 
 impl<'c> DemRuns<'c> {
     /// Runs every one not in the cache (`RECOATER_DEM_CACHE` when set).
-    pub(super) fn new(conds: &'c [Condition], budget: &'c DemBudget) -> Self {
+    pub(super) fn new(
+        conds: &'c [Condition],
+        budget: &'c DemBudget,
+        progress: &(dyn Fn(&Progress) + Sync),
+    ) -> Self {
         let cache = Cache::new(std::env::var_os("RECOATER_DEM_CACHE").map(PathBuf::from));
         let seeds: Vec<u64> = (1..=budget.seeds.max(1)).collect();
         let mut jobs = Vec::new();
@@ -216,7 +248,7 @@ impl<'c> DemRuns<'c> {
                 }
             }
         }
-        run_all(&jobs, conds, budget, &cache);
+        run_all(&jobs, conds, budget, &cache, progress);
         Self {
             conds,
             budget,

@@ -46,10 +46,14 @@ use crate::positioner::files::{FileError, err};
 ///
 /// # Errors
 /// [`FileError`] for a malformed observations.csv.
-pub fn problem(runs: &[Run], budget: &DemBudget) -> Result<Problem, FileError> {
+pub fn problem(
+    runs: &[Run],
+    budget: &DemBudget,
+    progress: &(dyn Fn(&crate::discrepancy::Progress) + Sync),
+) -> Result<Problem, FileError> {
     let file = &runs[0].path;
     let (conds, obs) = read(file)?;
-    let dem = DemRuns::new(&conds, budget);
+    let dem = DemRuns::new(&conds, budget, progress);
     let groups = ReplicateGroups::new(conds.len(), &obs);
     let noise = replicate_noise(&groups, &obs);
     let gammas: Vec<f64> = std::iter::once(0.0).chain(GAMMA_GRID).collect();

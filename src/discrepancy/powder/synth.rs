@@ -65,7 +65,7 @@ pub fn synthesize(
         .flat_map(|k| (0..t.replicates).map(move |rep| (k, rep)))
         .map(|(k, rep)| (k, t.gamma, t.rolling, machine_seed(k, rep)))
         .collect();
-    run_all(&jobs, &conds, &t.budget, &cache);
+    run_all(&jobs, &conds, &t.budget, &cache, &|_| {});
     let mut text = HEADER.join(",") + "\n";
     for (k, (c, powder)) in conds.iter().zip(&t.powders).enumerate() {
         for rep in 0..t.replicates {
