@@ -440,14 +440,17 @@ fn a_powder_run_shows_its_dem_runs_on_the_cli_and_the_live_stream() {
     let total =
         2 * (1 + GAMMA_GRID.len() + ROLLING_GRID.len() + JOINT_GAMMA.len() * JOINT_ROLLING.len());
 
-    let o = Command::new(env!("CARGO_BIN_EXE_recoater"))
-        .arg("discrepancy")
-        .arg(&data)
-        .arg("--out")
-        .arg(dir.path().join("report"))
-        .env("RECOATER_DEM_CACHE", dir.path().join("cli-cache"))
-        .output()
-        .unwrap();
+    let cli = |report: &str| {
+        Command::new(env!("CARGO_BIN_EXE_recoater"))
+            .arg("discrepancy")
+            .arg(&data)
+            .arg("--out")
+            .arg(dir.path().join(report))
+            .env("RECOATER_DEM_CACHE", dir.path().join("cli-cache"))
+            .output()
+            .unwrap()
+    };
+    let o = cli("report");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("DEM runs ")).collect();
@@ -470,14 +473,7 @@ fn a_powder_run_shows_its_dem_runs_on_the_cli_and_the_live_stream() {
         "{err}"
     );
     // Again: everything from the cache, said so.
-    let again = Command::new(env!("CARGO_BIN_EXE_recoater"))
-        .arg("discrepancy")
-        .arg(&data)
-        .arg("--out")
-        .arg(dir.path().join("report2"))
-        .env("RECOATER_DEM_CACHE", dir.path().join("cli-cache"))
-        .output()
-        .unwrap();
+    let again = cli("report2");
     assert!(
         String::from_utf8_lossy(&again.stderr).contains(&format!(
             "DEM runs {total}/{total} ({total} from the cache)"
