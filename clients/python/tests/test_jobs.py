@@ -159,8 +159,14 @@ def test_a_calibration_session_and_the_discrepancy_workflow_on_its_runs(client: 
     assert session["result"]["calibration_id"]
     assert client.run(ids[-1])["kind"] == "calibration"
 
-    report = client.discrepancy(runs=ids, seed=1)
+    seen: list[dict] = []
+    report = client.discrepancy(runs=ids, seed=1, progress=seen.append)
     assert report["kind"] == "force"
+    # The live stream's messages of this run: running, then done with the
+    # report's id and verdict.
+    assert seen and seen[0]["state"] == "running", seen
+    assert seen[-1]["state"] == "done" and seen[-1]["id"] == report["id"], seen
+    assert seen[-1]["verdict"] == report["verdict"]
     assert report["verdict"] in ("accepted", "ambiguous", "none", "unexplained")
     md = client.discrepancy_file(report["id"], "report.md")
     assert md.startswith("#") and "force" in md.lower()

@@ -515,16 +515,27 @@ class Recoater:
         runs: Sequence[int] | None = None,
         dataset: dict[str, Any] | None = None,
         seed: int | None = None,
+        progress: Callable[[dict[str, Any]], None] | None = None,
     ) -> dict[str, Any]:
         """Runs the discrepancy workflow on stored ``runs`` (ids, in time
         order) or on an inline ``dataset`` (exactly one), and returns its
-        report (``id``, ``verdict``, …; docs/discrepancy.md)."""
+        report (``id``, ``verdict``, …; docs/discrepancy.md).
+
+        ``progress`` is called from a background thread with each
+        ``discrepancy`` message of the live stream while the request runs
+        (``state``, and ``dem`` {``done``, ``total``, ``eta_s``, …} while a
+        powder dataset's DEM runs): the daemon's latest discrepancy run,
+        which is this one unless another client started one at the same
+        time."""
         if (runs is None) == (dataset is None):
             raise ValueError("give exactly one of runs and dataset")
         body: dict[str, Any] = {"runs": [int(r) for r in runs]} if runs is not None else {"dataset": dataset}
         if seed is not None:
             body["seed"] = seed
-        return self._json("POST", "/api/v1/discrepancy", json_body=body, timeout=None)
+        if progress is None:
+            return self._json("POST", "/api/v1/discrepancy", json_body=body, timeout=None)
+        with _Follower(self, progress):
+            return self._json("POST", "/api/v1/discrepancy", json_body=body, timeout=None)
 
     @operation("GET", "/api/v1/discrepancy/{id}/{file}")
     def discrepancy_file(self, report_id: str, file: str = "report.md") -> str:
@@ -586,6 +597,48 @@ class Recoater:
                 msg = json.loads(raw)
                 if wanted is None or msg.get("type") in wanted:
                     yield msg
+
+
+class _Follower:
+    """Reads the live stream's ``discrepancy`` messages in a thread while
+    the caller waits for its request; the stream is open (its first status
+    message read) before the request is sent."""
+
+    def __init__(self, client: Recoater, progress: Callable[[dict[str, Any]], None]) -> None:
+        import threading
+
+        from websockets.sync.client import connect
+
+        self._progress = progress
+        self._stop = threading.Event()
+        conn = connect(client._stream_url(), additional_headers=client._stream_headers(), open_timeout=client.timeout)
+        self._ws = conn.__enter__()
+        self._ws.recv(timeout=client.timeout)  # the status sent on connecting
+        self._thread = threading.Thread(target=self._run, daemon=True, name="recoater-discrepancy")
+
+    def __enter__(self) -> _Follower:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                raw = self._ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except Exception:  # noqa: BLE001 - the stream closed: nothing more to report
+                return
+            msg = json.loads(raw)
+            if msg.get("type") == "discrepancy":
+                self._progress(msg["progress"])
+
+    def __exit__(self, *exc: object) -> None:
+        # The last message (how the run ended) is sent before the answer:
+        # give the reader a moment to pass it on.
+        time.sleep(0.3)
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self._ws.__exit__(None, None, None)
 
 
 def _stream_refused(e: Any) -> Exception:
