@@ -3,7 +3,8 @@
 # machine: a virtual environment with the locked packages
 # (requirements-test.lock, every file's hash checked), the client installed
 # into it as a user would (`pip install ./clients/python`), the daemon
-# built, then pytest. Extra arguments go to pytest.
+# built (unless RECOATER_BIN names one), then pytest. Extra arguments go to
+# pytest.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
@@ -23,8 +24,14 @@ fi
 pip_ install --quiet --no-deps --no-build-isolation --force-reinstall "$here"
 pip_ check
 
-(cd "$repo" && cargo build --bin recoater)
+# The daemon: $RECOATER_BIN as given (.ci/run passes the one its test run
+# built), else built here.
+if [ -z "${RECOATER_BIN:-}" ]; then
+  (cd "$repo" && cargo build --bin recoater)
+  RECOATER_BIN="$target/debug/recoater"
+fi
+export RECOATER_BIN
 cd "$here"
 # The package is typed (py.typed): its annotations are checked.
 "$venv/bin/python" -m mypy
-RECOATER_BIN="$target/debug/recoater" "$venv/bin/python" -m pytest tests "$@"
+"$venv/bin/python" -m pytest tests "$@"
