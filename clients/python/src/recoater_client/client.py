@@ -611,6 +611,7 @@ class _Follower:
 
         self._progress = progress
         self._stop = threading.Event()
+        self._ended = threading.Event()
         conn = connect(client._stream_url(), additional_headers=client._stream_headers(), open_timeout=client.timeout)
         self._ws = conn.__enter__()
         self._ws.recv(timeout=client.timeout)  # the status sent on connecting
@@ -631,11 +632,14 @@ class _Follower:
             msg = json.loads(raw)
             if msg.get("type") == "discrepancy":
                 self._progress(msg["progress"])
+                if (msg["progress"] or {}).get("state") in ("done", "failed"):
+                    self._ended.set()
 
     def __exit__(self, *exc: object) -> None:
         # The last message (how the run ended) is sent before the answer:
-        # give the reader a moment to pass it on.
-        time.sleep(0.3)
+        # wait for the reader to pass it on (bounded, should the stream
+        # have dropped it for a slow reader).
+        self._ended.wait(timeout=10)
         self._stop.set()
         self._thread.join(timeout=5)
         self._ws.__exit__(None, None, None)
