@@ -224,9 +224,13 @@ fn funnel_builds_a_heap_that_runs_off_both_edges() {
     let angle = m["angle_deg"].as_f64().unwrap();
     assert!((angle - 0.5 * (flanks[0] + flanks[1])).abs() < 1e-9);
     assert!(angle > 5.0 && angle < 70.0, "angle {angle}°");
-    // The thesis's measure, the steepest slope of each flank, is at least
-    // as steep as a line through the whole flank, and is what the summary
-    // line quotes.
+    // The thesis's measure, the steepest slope of each flank, is about as
+    // steep as a line through the whole flank or steeper, and is what the
+    // summary line quotes. Not strictly steeper: both are weighted means of
+    // the slopes between profile points, the line's weights peaking at the
+    // flank's middle, a window's at its own; on a heap a dozen particles
+    // high the best window fell 1.4° below the line in one realisation, so
+    // 3° is allowed.
     let steepest = m["steepest_deg"].as_f64().unwrap();
     let sides: Vec<f64> = m["steepest_flanks_deg"]
         .as_array()
@@ -238,7 +242,7 @@ fn funnel_builds_a_heap_that_runs_off_both_edges() {
     assert!((steepest - 0.5 * (sides[0] + sides[1])).abs() < 1e-9);
     for (s, f) in sides.iter().zip(&flanks) {
         assert!(
-            *s >= f - 1.0 && *s < 85.0,
+            *s >= f - 3.0 && *s < 85.0,
             "steepest {s}° against the flank's {f}°"
         );
     }

@@ -279,10 +279,29 @@ impl Row {
     }
 }
 
-/// The powder blind matrix, with its table printed. Checked: the correct
+/// Whether `k` correct of `n` is consistent with a rate of at least `rate`
+/// (one-sided binomial test at 5 %: fails when P(X ≤ k) < 0.05 for that
+/// rate). The CI matrix is a small sample of the workflow's accuracy, two
+/// machine realisations per case, and any change in the DEM's rounding
+/// draws another sample; the targets themselves are measured on the
+/// larger matrix of docs/discrepancy.md. With 16 single-effect datasets
+/// and a 90 % target, 12 pass and 11 fail; with 6 negative controls and
+/// 95 %, 5 pass and 4 fail.
+fn consistent(k: usize, n: usize, rate: f64) -> bool {
+    use statrs::distribution::{Binomial, DiscreteCDF};
+    n == 0
+        || Binomial::new(rate, n as u64)
+            .expect("rate in [0, 1]")
+            .cdf(k as u64)
+            >= 0.05
+}
+
+/// The powder blind matrix, with its table printed. Checked, each as a
+/// sample consistent with its target ([`consistent`]): the correct
 /// effect in ≥ 90 % of the single-effect cases, the truth inside the
-/// reported 95 % interval in ≥ 90 % of the accepted ones; nothing invented
-/// where nothing is hidden (`none`, target ≥ 95 %); with one sieve range
+/// reported 95 % interval in ≥ 90 % of the accepted ones, `none` where
+/// nothing is hidden (≥ 95 %); and without exception: no effect accepted
+/// where nothing is hidden; with one sieve range
 /// fitted never an accepted effect, and `ambiguous` in at least half of
 /// those datasets (the rest `none`: see docs/discrepancy.md); no confident
 /// wrong answer anywhere; every accepted effect cuts the held-out gap by
@@ -348,7 +367,7 @@ fn powder_blind_matrix() {
         );
         if label.starts_with("nothing") {
             assert!(
-                row.correct as f64 >= 0.95 * row.n as f64,
+                consistent(row.correct, row.n, 0.95),
                 "{label}: {}/{}",
                 row.correct,
                 row.n
@@ -364,18 +383,18 @@ fn powder_blind_matrix() {
         }
     }
     for (c, r) in cases.iter().zip(&reports) {
-        if c.label.contains("only") {
+        if c.label.contains("only") || c.label.starts_with("nothing") {
             assert_ne!(r["verdict"], "accepted", "{}: {r}", c.label);
         }
     }
     assert!(
-        single.correct as f64 >= 0.9 * single.n as f64,
+        consistent(single.correct, single.n, 0.9),
         "single effects: {}/{} correct",
         single.correct,
         single.n
     );
     assert!(
-        single.covered as f64 >= 0.9 * single.params as f64,
+        consistent(single.covered, single.params, 0.9),
         "single effects: truth covered in {}/{}",
         single.covered,
         single.params

@@ -441,12 +441,12 @@ impl ContactModel {
         // friction limits use the elastic force plus the pull-off force.
         let fc = (fel + fpo).max(0.0);
 
-        // Tangential spring: rotate the stored displacement into the
-        // current tangent plane (keeping its length), then integrate.
+        // Tangential spring: turn the stored displacement into the current
+        // tangent plane by dropping its normal component, then integrate.
         let vt = sub(c.v_rel, scale(n, vn));
         let kt = self.kt_ratio * kn_tan;
         let ct = self.kt_ratio * cn;
-        let mut xi = project_keep_length([hist[0], hist[1], hist[2]], n);
+        let mut xi = to_tangent_plane([hist[0], hist[1], hist[2]], n);
         xi = add(xi, scale(vt, dt));
         let mut ft = sub(scale(xi, -kt), scale(vt, ct));
         let lim = inter.friction * fc;
@@ -470,7 +470,7 @@ impl ContactModel {
         let mur = inter.rolling_friction;
         if mur > 0.0 && kr > 0.0 {
             let vr = scale(cross(c.omega_rel, n), pc.r_star_m);
-            let mut xr = project_keep_length([hist[3], hist[4], hist[5]], n);
+            let mut xr = to_tangent_plane([hist[3], hist[4], hist[5]], n);
             xr = add(xr, scale(vr, dt));
             let cr = self.kr_ratio * ct;
             let mut fr = sub(scale(xr, -kr), scale(vr, cr));
@@ -536,18 +536,20 @@ pub struct ContactForce {
     pub rolling_torque: [f64; 3],
 }
 
-#[inline]
-fn project_keep_length(v: [f64; 3], n: [f64; 3]) -> [f64; 3] {
-    let len2 = dot(v, v);
-    if len2 == 0.0 {
-        return v;
-    }
-    let p = sub(v, scale(n, dot(v, n)));
-    let p2 = dot(p, p);
-    if p2 == 0.0 {
-        return [0.0; 3];
-    }
-    scale(p, (len2 / p2).sqrt())
+/// `v` without its component along the unit normal `n`.
+///
+/// A stored spring displacement lies in the tangent plane of the step that
+/// wrote it; the contact normal has turned since by an angle θ of order
+/// |v_t| dt / R (about 10⁻³ rad per step while a particle rolls), so the
+/// normal component is of order θ |v| and dropping it shortens the spring by
+/// a factor cos θ ≈ 1 − θ²/2, some 10⁻⁶ per step. Rescaling to the old
+/// length costs a division and a square root per spring and contact, the
+/// slowest operations of the pair loop; LIGGGHTS 3.8 does not rescale either
+/// (`src/tangential_model_history.h`: the normal component of the shear
+/// history is subtracted, nothing more).
+#[inline(always)]
+fn to_tangent_plane(v: [f64; 3], n: [f64; 3]) -> [f64; 3] {
+    sub(v, scale(n, dot(v, n)))
 }
 
 /// a + b.

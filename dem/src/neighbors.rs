@@ -192,21 +192,18 @@ impl NeighborList {
         }
     }
 
-    /// Rebuilds the list for particles at `pos` with radii `radius`;
-    /// inactive particles get empty rows and appear in no row. `range_m` is
-    /// the interaction range beyond touching.
-    pub fn build(
+    /// The cell grid for a build and the active particles binned into it
+    /// (counting sort: `cell_items` holds them cell by cell, each cell in
+    /// increasing index).
+    fn bin(
         &mut self,
         domain: &Domain,
         pos: &[[f64; 3]],
         radius: &[f64],
         active: &[bool],
         range_m: f64,
-    ) {
+    ) -> Grid {
         let n = pos.len();
-        self.builds += 1;
-        self.ref_pos.clear();
-        self.ref_pos.extend_from_slice(pos);
         let r_max = radius
             .iter()
             .zip(active)
@@ -230,7 +227,6 @@ impl NeighborList {
             g.inv[k] = g.n[k] as f64 / l;
         }
         let ncell = g.n[0] * g.n[1] * g.n[2];
-        // Counting sort of particles by cell.
         self.cell_of.clear();
         self.cell_of.resize(n, u32::MAX);
         self.cell_start.clear();
@@ -247,16 +243,49 @@ impl NeighborList {
         }
         self.cell_items.clear();
         self.cell_items.resize(self.cell_start[ncell] as usize, 0);
-        {
-            let mut fill: Vec<u32> = self.cell_start[..ncell].to_vec();
-            for i in 0..n {
-                let c = self.cell_of[i];
-                if c != u32::MAX {
-                    self.cell_items[fill[c as usize] as usize] = i as u32;
-                    fill[c as usize] += 1;
-                }
+        let mut fill: Vec<u32> = self.cell_start[..ncell].to_vec();
+        for i in 0..n {
+            let c = self.cell_of[i];
+            if c != u32::MAX {
+                self.cell_items[fill[c as usize] as usize] = i as u32;
+                fill[c as usize] += 1;
             }
         }
+        g
+    }
+
+    /// The active particles in the order of the cells a build would put
+    /// them in (the grid's x slabs, then z, then y; within a cell by
+    /// index). Numbering particles in this order puts a particle's
+    /// partners at nearby indices.
+    pub(crate) fn cell_order(
+        &mut self,
+        domain: &Domain,
+        pos: &[[f64; 3]],
+        radius: &[f64],
+        active: &[bool],
+        range_m: f64,
+    ) -> &[u32] {
+        self.bin(domain, pos, radius, active, range_m);
+        &self.cell_items
+    }
+
+    /// Rebuilds the list for particles at `pos` with radii `radius`;
+    /// inactive particles get empty rows and appear in no row. `range_m` is
+    /// the interaction range beyond touching.
+    pub fn build(
+        &mut self,
+        domain: &Domain,
+        pos: &[[f64; 3]],
+        radius: &[f64],
+        active: &[bool],
+        range_m: f64,
+    ) {
+        let n = pos.len();
+        self.builds += 1;
+        self.ref_pos.clear();
+        self.ref_pos.extend_from_slice(pos);
+        let g = self.bin(domain, pos, radius, active, range_m);
         // Offsets of the stencil along each axis, without duplicates when a
         // periodic axis has fewer than three cells.
         let stencil = |k: usize| -> Vec<isize> {

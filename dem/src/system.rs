@@ -5,7 +5,16 @@
 //!
 //! Chunks depend only on the particle count and every sum is taken in a
 //! fixed order, so results are bit-identical for any number of threads.
+//!
+//! At each neighbour rebuild the particles are renumbered in the order of
+//! the neighbour grid's cells, so that a particle's partners sit at nearby
+//! indices: the pair loop reads memory close to what it just read, and most
+//! pairs fall within one chunk instead of crossing to another (a settled
+//! bed in insertion order has nearly every pair crossing). Callers never see
+//! the internal numbering: every method takes and returns the index a
+//! particle got from [`Simulation::add_particle`].
 
+use std::cell::OnceCell;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -123,6 +132,53 @@ pub struct Simulation {
     time_s: f64,
     steps: u64,
     times: StageTimes,
+    /// Internal index → the caller's index.
+    ext_of: Vec<u32>,
+    /// The caller's index → internal index.
+    slot: Vec<u32>,
+    /// Whether the internal numbering is still the caller's.
+    identity: bool,
+    /// Whether rebuilds renumber (see [`Simulation::set_renumbering`]).
+    renumbering: bool,
+    /// The per-particle arrays in the caller's order, gathered on first use
+    /// after a change (only when the numbering differs).
+    view: View,
+}
+
+/// Per-particle arrays in the caller's numbering, each filled when first
+/// asked for and dropped when the internal one changes.
+#[derive(Default)]
+struct View {
+    pos: OnceCell<Vec<[f64; 3]>>,
+    vel: OnceCell<Vec<[f64; 3]>>,
+    omega: OnceCell<Vec<[f64; 3]>>,
+    radius: OnceCell<Vec<f64>>,
+    mass: OnceCell<Vec<f64>>,
+    active: OnceCell<Vec<bool>>,
+}
+
+impl View {
+    /// Drops the views of the arrays that move every step.
+    fn motion_changed(&mut self) {
+        self.pos.take();
+        self.vel.take();
+        self.omega.take();
+    }
+    fn all_changed(&mut self) {
+        *self = Self::default();
+    }
+}
+
+/// `internal` in the caller's numbering: element `e` is `internal[slot[e]]`.
+fn gather<T: Copy>(internal: &[T], slot: &[u32]) -> Vec<T> {
+    slot.iter().map(|&k| internal[k as usize]).collect()
+}
+
+/// Reorders `v` so that element `k` becomes `v[order[k]]`.
+fn permute<T: Copy>(v: &mut Vec<T>, order: &[u32], scratch: &mut Vec<T>) {
+    scratch.clear();
+    scratch.extend(order.iter().map(|&o| v[o as usize]));
+    std::mem::swap(v, scratch);
 }
 
 /// Below this many particles the chunks run one after the other on the
@@ -183,7 +239,34 @@ impl Simulation {
             time_s: 0.0,
             steps: 0,
             times: StageTimes::default(),
+            ext_of: Vec::new(),
+            slot: Vec::new(),
+            identity: true,
+            renumbering: true,
+            view: View::default(),
         }
+    }
+
+    /// The caller's array `internal` in the caller's numbering.
+    fn external<'a, T: Copy>(&'a self, cell: &'a OnceCell<Vec<T>>, internal: &'a [T]) -> &'a [T] {
+        if self.identity {
+            internal
+        } else {
+            cell.get_or_init(|| gather(internal, &self.slot))
+        }
+    }
+
+    /// Internal index of the caller's particle `i`.
+    #[inline]
+    fn at(&self, i: usize) -> usize {
+        self.slot[i] as usize
+    }
+
+    /// Whether neighbour rebuilds renumber the particles along the cells
+    /// (the default). Off, the internal numbering stays the caller's: the
+    /// same physics with other rounding, slower; for comparisons.
+    pub fn set_renumbering(&mut self, on: bool) {
+        self.renumbering = on;
     }
 
     /// Whether a stage runs its chunks on the pool: with enough particles
@@ -219,7 +302,12 @@ impl Simulation {
         self.wall_hist.extend(std::iter::repeat_n([0.0; 6], nw));
         self.dirty = true;
         self.forces_valid = false;
-        self.pos.len() - 1
+        let id = self.pos.len() - 1;
+        let id32 = u32::try_from(id).expect("fewer than 2³² particles");
+        self.ext_of.push(id32);
+        self.slot.push(id32);
+        self.view.all_changed();
+        id
     }
 
     /// Adds a wall and returns its index.
@@ -263,36 +351,46 @@ impl Simulation {
 
     /// Sets a particle's velocity, m/s.
     pub fn set_velocity(&mut self, i: usize, v_m_s: [f64; 3]) {
-        self.vel[i] = v_m_s;
+        let k = self.at(i);
+        self.vel[k] = v_m_s;
+        self.view.vel.take();
     }
 
     /// Sets a particle's angular velocity, rad/s.
     pub fn set_angular_velocity(&mut self, i: usize, w_rad_s: [f64; 3]) {
-        self.omega[i] = w_rad_s;
+        let k = self.at(i);
+        self.omega[k] = w_rad_s;
+        self.view.omega.take();
     }
 
     /// Moves a particle, m.
     pub fn set_position(&mut self, i: usize, pos_m: [f64; 3]) {
-        self.pos[i] = pos_m;
+        let k = self.at(i);
+        self.pos[k] = pos_m;
+        self.view.pos.take();
         self.dirty = true;
         self.forces_valid = false;
     }
 
     /// A fixed particle moves at its set velocity whatever the forces.
     pub fn set_fixed(&mut self, i: usize, fixed: bool) {
-        self.fixed[i] = fixed;
+        let k = self.at(i);
+        self.fixed[k] = fixed;
     }
 
     /// A constant external force on a particle, N (besides gravity).
     pub fn set_external_force(&mut self, i: usize, f_n: [f64; 3]) {
-        self.ext_force[i] = f_n;
+        let k = self.at(i);
+        self.ext_force[k] = f_n;
     }
 
     /// Takes a particle out of the simulation (it keeps its last state).
     pub fn deactivate(&mut self, i: usize) {
-        if self.active[i] {
-            self.active[i] = false;
-            self.acc[i] = Accum::default();
+        let k = self.at(i);
+        if self.active[k] {
+            self.active[k] = false;
+            self.acc[k] = Accum::default();
+            self.view.active.take();
             self.dirty = true;
         }
     }
@@ -309,32 +407,32 @@ impl Simulation {
 
     /// Positions, m.
     pub fn positions(&self) -> &[[f64; 3]] {
-        &self.pos
+        self.external(&self.view.pos, &self.pos)
     }
     /// Velocities, m/s.
     pub fn velocities(&self) -> &[[f64; 3]] {
-        &self.vel
+        self.external(&self.view.vel, &self.vel)
     }
     /// Angular velocities, rad/s.
     pub fn angular_velocities(&self) -> &[[f64; 3]] {
-        &self.omega
+        self.external(&self.view.omega, &self.omega)
     }
     /// Radii, m.
     pub fn radii(&self) -> &[f64] {
-        &self.radius
+        self.external(&self.view.radius, &self.radius)
     }
     /// Masses, kg.
     pub fn masses(&self) -> &[f64] {
-        &self.mass
+        self.external(&self.view.mass, &self.mass)
     }
     /// Which particles take part.
     pub fn active(&self) -> &[bool] {
-        &self.active
+        self.external(&self.view.active, &self.active)
     }
     /// Contact force on particle `i` (pairs and walls, no gravity) from
     /// the last force evaluation, N.
     pub fn contact_force_n(&self, i: usize) -> [f64; 3] {
-        self.acc[i].f
+        self.acc[self.at(i)].f
     }
     /// Simulated time, s.
     pub fn time_s(&self) -> f64 {
@@ -402,6 +500,8 @@ impl Simulation {
             + cap(&self.chunk_wall_force)
             + self.chunk_wall_force.iter().map(cap).sum::<usize>()
             + cap(&self.chunk_disp2)
+            + cap(&self.ext_of)
+            + cap(&self.slot)
     }
     /// Translational kinetic energy of the active, free particles, J.
     pub fn kinetic_energy_j(&self) -> f64 {
@@ -457,6 +557,7 @@ impl Simulation {
         self.times.force_s += (t3 - t2).as_secs_f64();
         self.time_s += dt;
         self.steps += 1;
+        self.view.motion_changed();
     }
 
     fn rebuild_if_needed(&mut self, force: bool) {
@@ -471,6 +572,7 @@ impl Simulation {
         let range = self.cfg.contact.adhesion_cutoff_m;
         self.old_offsets.clone_from(&self.nlist.offsets);
         self.old_neighbors.clone_from(&self.nlist.neighbors);
+        let renumbered = self.renumber(range);
         self.nlist.build(
             &self.cfg.domain,
             &self.pos,
@@ -481,6 +583,97 @@ impl Simulation {
         let new_len = self.nlist.neighbors.len();
         self.pair_hist_new.clear();
         self.pair_hist_new.resize(new_len, [0.0; 6]);
+        match renumbered {
+            None => self.carry_histories_same_numbering(),
+            Some(new_of) => self.carry_histories_renumbered(&new_of),
+        }
+        std::mem::swap(&mut self.pair_hist, &mut self.pair_hist_new);
+        self.pair_reach2.clear();
+        self.pair_consts.clear();
+        let model = &self.cfg.contact;
+        for i in 0..self.pos.len() {
+            let (ri, mi) = (self.radius[i], self.mass[i]);
+            for &j in self.nlist.row(i) {
+                let (rj, mj) = (self.radius[j as usize], self.mass[j as usize]);
+                let reach = ri + rj + range;
+                self.pair_reach2.push(reach * reach);
+                self.pair_consts.push(model.pair_consts(
+                    ri * rj / (ri + rj),
+                    mi * mj / (mi + mj),
+                    &model.particle,
+                ));
+            }
+        }
+        self.dirty = false;
+        self.chunk_disp2.iter_mut().for_each(|d| *d = 0.0);
+        self.build_wall_candidates();
+    }
+
+    /// Renumbers the particles in the neighbour grid's cell order (inactive
+    /// ones last, in their old order) and returns, for each old internal
+    /// index, its new one; `None` if the order did not change. Every
+    /// per-particle array moves with it.
+    fn renumber(&mut self, range: f64) -> Option<Vec<u32>> {
+        if !self.renumbering {
+            return None;
+        }
+        let n = self.pos.len();
+        let mut order: Vec<u32> = self
+            .nlist
+            .cell_order(
+                &self.cfg.domain,
+                &self.pos,
+                &self.radius,
+                &self.active,
+                range,
+            )
+            .to_vec();
+        order.extend((0..n as u32).filter(|&i| !self.active[i as usize]));
+        debug_assert_eq!(order.len(), n);
+        if order.iter().enumerate().all(|(k, &o)| o as usize == k) {
+            return None;
+        }
+        let mut v3 = Vec::new();
+        permute(&mut self.pos, &order, &mut v3);
+        permute(&mut self.vel, &order, &mut v3);
+        permute(&mut self.omega, &order, &mut v3);
+        permute(&mut self.vpred, &order, &mut v3);
+        permute(&mut self.wpred, &order, &mut v3);
+        permute(&mut self.ext_force, &order, &mut v3);
+        let mut v1 = Vec::new();
+        permute(&mut self.radius, &order, &mut v1);
+        permute(&mut self.mass, &order, &mut v1);
+        permute(&mut self.inv_mass, &order, &mut v1);
+        permute(&mut self.inv_inertia, &order, &mut v1);
+        let mut vb = Vec::new();
+        permute(&mut self.fixed, &order, &mut vb);
+        permute(&mut self.active, &order, &mut vb);
+        permute(&mut self.acc, &order, &mut Vec::new());
+        permute(&mut self.ext_of, &order, &mut Vec::new());
+        let nw = self.walls.len();
+        if nw > 0 {
+            let mut wh = Vec::with_capacity(self.wall_hist.len());
+            for &o in &order {
+                let o = o as usize;
+                wh.extend_from_slice(&self.wall_hist[o * nw..(o + 1) * nw]);
+            }
+            self.wall_hist = wh;
+        }
+        let mut new_of = vec![0u32; n];
+        for (k, &o) in order.iter().enumerate() {
+            new_of[o as usize] = k as u32;
+        }
+        for (k, &e) in self.ext_of.iter().enumerate() {
+            self.slot[e as usize] = k as u32;
+        }
+        self.identity = false;
+        self.view.all_changed();
+        Some(new_of)
+    }
+
+    /// Moves each spring history of the old list to the same pair in the
+    /// rebuilt one (rows merge: both sorted by partner).
+    fn carry_histories_same_numbering(&mut self) {
         let n_old = self.old_offsets.len().saturating_sub(1);
         for i in 0..self.pos.len().min(n_old) {
             let (a0, a1) = (
@@ -508,26 +701,68 @@ impl Simulation {
                 }
             }
         }
-        std::mem::swap(&mut self.pair_hist, &mut self.pair_hist_new);
-        self.pair_reach2.clear();
-        self.pair_consts.clear();
-        let model = &self.cfg.contact;
-        for i in 0..self.pos.len() {
-            let (ri, mi) = (self.radius[i], self.mass[i]);
-            for &j in self.nlist.row(i) {
-                let (rj, mj) = (self.radius[j as usize], self.mass[j as usize]);
-                let reach = ri + rj + range;
-                self.pair_reach2.push(reach * reach);
-                self.pair_consts.push(model.pair_consts(
-                    ri * rj / (ri + rj),
-                    mi * mj / (mi + mj),
-                    &model.particle,
-                ));
+    }
+
+    /// The same after a renumbering (`new_of`: old index → new): the old
+    /// pairs are filed by their lower new index and merged with the
+    /// rebuilt rows. A pair whose two particles swapped order is seen from
+    /// the other particle: its tangential displacement changes sign (the
+    /// relative velocity and the normal both do), its rolling displacement
+    /// does not (R* (ω_i − ω_j) × n is symmetric).
+    fn carry_histories_renumbered(&mut self, new_of: &[u32]) {
+        let n = self.pos.len();
+        let n_old = self.old_offsets.len().saturating_sub(1).min(new_of.len());
+        let mut start = vec![0u32; n + 1];
+        for a in 0..n_old {
+            for k in self.old_offsets[a] as usize..self.old_offsets[a + 1] as usize {
+                let (na, nb) = (new_of[a], new_of[self.old_neighbors[k] as usize]);
+                start[na.min(nb) as usize + 1] += 1;
             }
         }
-        self.dirty = false;
-        self.chunk_disp2.iter_mut().for_each(|d| *d = 0.0);
-        self.build_wall_candidates();
+        for i in 0..n {
+            start[i + 1] += start[i];
+        }
+        // (partner, old slot, swapped)
+        let mut filed = vec![(0u32, 0u32, false); start[n] as usize];
+        let mut fill = start[..n].to_vec();
+        for a in 0..n_old {
+            for k in self.old_offsets[a] as usize..self.old_offsets[a + 1] as usize {
+                let (na, nb) = (new_of[a], new_of[self.old_neighbors[k] as usize]);
+                let row = na.min(nb) as usize;
+                filed[fill[row] as usize] = (na.max(nb), k as u32, na > nb);
+                fill[row] += 1;
+            }
+        }
+        for i in 0..n {
+            let old = &mut filed[start[i] as usize..start[i + 1] as usize];
+            if old.is_empty() {
+                continue;
+            }
+            old.sort_unstable_by_key(|e| e.0);
+            let (b0, b1) = (
+                self.nlist.offsets[i] as usize,
+                self.nlist.offsets[i + 1] as usize,
+            );
+            let (mut a, mut b) = (0, b0);
+            while a < old.len() && b < b1 {
+                let (ja, jb) = (old[a].0, self.nlist.neighbors[b]);
+                if ja == jb {
+                    let mut h = self.pair_hist[old[a].1 as usize];
+                    if old[a].2 {
+                        h[0] = -h[0];
+                        h[1] = -h[1];
+                        h[2] = -h[2];
+                    }
+                    self.pair_hist_new[b] = h;
+                    a += 1;
+                    b += 1;
+                } else if ja < jb {
+                    a += 1;
+                } else {
+                    b += 1;
+                }
+            }
+        }
     }
 
     /// Rebuilds each particle's row of walls it may touch. A particle moves

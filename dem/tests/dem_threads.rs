@@ -1,9 +1,13 @@
 //! The DEM's results do not depend on the number of worker threads: a
 //! lattice of 4,096 cohesive particles pressed slightly into each other
-//! and numbered in random order, set moving in random directions (so that most pair forces cross chunk
-//! boundaries, from many chunks at once), released,
+//! and numbered in random order, set moving in random directions, released,
 //! gives the same positions, velocities and spins bit for bit on one, two
-//! and three threads.
+//! and three threads — with the particles renumbered along the cells at
+//! each rebuild (the default) and without (then most pair forces cross
+//! chunk boundaries, from many chunks at once).
+//!
+//! And renumbering changes only the rounding: the same run with and
+//! without it ends within rounding of each other.
 
 use dem::geometry::Wall;
 use dem::neighbors::Domain;
@@ -19,7 +23,7 @@ const CELLS: [usize; 3] = [16, 4, 64];
 /// Lattice spacing, m: about the medium powder's median size.
 const SPACING: f64 = 34e-6;
 
-fn run(threads: usize) -> State {
+fn run(threads: usize, renumber: bool) -> State {
     let psd = SizeSpec::MEDIUM.fit();
     let domain = Domain {
         lo: [0.0, 0.0, -50e-6],
@@ -38,6 +42,7 @@ fn run(threads: usize) -> State {
     let mut sim =
         scenario::powder_simulation(&ContactParams::default(), &numerics, &psd, 4430.0, domain);
     sim.add_wall(Wall::floor(0.0));
+    sim.set_renumbering(renumber);
     let mut rng = rand::rngs::StdRng::seed_from_u64(11);
     let mut sites: Vec<[usize; 3]> = (0..CELLS[0])
         .flat_map(|i| (0..CELLS[1]).flat_map(move |j| (0..CELLS[2]).map(move |k| [i, j, k])))
@@ -66,9 +71,8 @@ fn run(threads: usize) -> State {
     )
 }
 
-#[test]
-fn results_are_the_same_bit_for_bit_on_any_number_of_threads() {
-    let one = run(1);
+fn same_on_any_number_of_threads(renumber: bool) {
+    let one = run(1, renumber);
     assert!(
         one.3 >= 2,
         "the run rebuilt its neighbour list {} times",
@@ -77,7 +81,7 @@ fn results_are_the_same_bit_for_bit_on_any_number_of_threads() {
     // Spins come only from tangential forces: contacts did work.
     assert!(one.2.iter().any(|w| w.iter().any(|c| c.abs() > 1.0)));
     for threads in [2, 3] {
-        let other = run(threads);
+        let other = run(threads, renumber);
         let same = |a: &[[f64; 3]], b: &[[f64; 3]]| {
             a.len() == b.len()
                 && a.iter()
@@ -94,4 +98,40 @@ fn results_are_the_same_bit_for_bit_on_any_number_of_threads() {
         );
         assert!(same(&one.2, &other.2), "spins differ on {threads} threads");
     }
+}
+
+#[test]
+fn results_are_the_same_bit_for_bit_on_any_number_of_threads() {
+    same_on_any_number_of_threads(true);
+}
+
+#[test]
+fn without_renumbering_too() {
+    same_on_any_number_of_threads(false);
+}
+
+#[test]
+fn renumbering_changes_only_the_rounding() {
+    // Pairs swap order when renumbered: their tangential spring history
+    // must change sign, their rolling history not. With either rule broken
+    // the two runs part by more than 0.1 µm within these steps (measured
+    // 0.13 and 0.14 µm); with both kept
+    // they differ by summation order only, grown by the flow's chaos over
+    // 1,500 steps: measured below 1e-15 m of position (a millionth of the
+    // 0.34 µm the particles move), checked below 1e-12 m.
+    let a = run(1, true);
+    let b = run(1, false);
+    assert!(a.3 >= 2, "rebuilt {} times", a.3);
+    let worst =
+        a.0.iter()
+            .zip(&b.0)
+            .flat_map(|(p, q)| (0..3).map(move |k| (p[k] - q[k]).abs()))
+            .fold(0.0f64, f64::max);
+    let spin =
+        a.2.iter()
+            .zip(&b.2)
+            .flat_map(|(p, q)| (0..3).map(move |k| (p[k] - q[k]).abs()))
+            .fold(0.0f64, f64::max);
+    eprintln!("largest difference: position {worst:.3e} m, spin {spin:.3e} rad/s");
+    assert!(worst < 1e-12, "positions part by {worst:.3e} m");
 }

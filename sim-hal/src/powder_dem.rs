@@ -29,8 +29,10 @@ use serde::{Deserialize, Serialize};
 use dem::{self, RecoatParams, RecoatResult, SizeSpec};
 
 /// Version of the DEM model and of the statistics drawn from it. It is part
-/// of every cache key: raise it whenever either changes.
-pub const MODEL_VERSION: u32 = 2;
+/// of every cache key: raise it whenever either changes. 3: spring
+/// histories turned into the tangent plane without rescaling and particles
+/// renumbered along the cells (the same statistics, other realisations).
+pub const MODEL_VERSION: u32 = 3;
 
 /// Where the simulated blade forces come from (`sim.powder.model`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
