@@ -763,6 +763,8 @@ fn plot(c: &Calibration) -> Result<String, CalibrateError> {
                 .configure_mesh()
                 .x_desc("γ/γ0 of the simulated powder")
                 .y_desc("angle of repose, °")
+                // Log-axis ticks carry binary rounding (0.30000000000000004).
+                .x_label_formatter(&|x| format!("{}", (x * 1e6).round() / 1e6))
                 .draw()?;
             let palette = [
                 RGBColor(31, 95, 191),
