@@ -136,9 +136,13 @@ fn the_dashboard_works_in_a_real_browser() {
         text.contains("min_velocity_mm_s = 5.0"),
         "default.toml changed"
     );
+    // The print step's layer-monitor verdicts are sized to the closed-form
+    // heap model (common::with_analytic_powder).
     std::fs::write(
         &config,
-        text.replace("min_velocity_mm_s = 5.0", "min_velocity_mm_s = 1.0"),
+        common::with_analytic_powder(
+            &text.replace("min_velocity_mm_s = 5.0", "min_velocity_mm_s = 1.0"),
+        ),
     )
     .unwrap();
     let d = Daemon::start_with(&config, dir.path(), 40.0, "model");

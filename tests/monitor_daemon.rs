@@ -28,7 +28,8 @@ fn daemon_with_calibration(dir: &std::path::Path) -> Daemon {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let text = std::fs::read_to_string(common::default_config()).unwrap();
+    let text =
+        common::with_analytic_powder(&std::fs::read_to_string(common::default_config()).unwrap());
     let mut cfg: toml::Table = toml::from_str(&text).unwrap();
     cfg["calibration"].as_table_mut().unwrap().insert(
         "file".into(),
@@ -197,7 +198,12 @@ fn a_short_feed_and_a_growing_contact_pause_the_print_and_say_where() {
 #[test]
 fn bad_monitor_and_simulator_settings_are_refused_and_queue_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 20.0);
+    let d = Daemon::start_with(
+        &common::analytic_config(dir.path()),
+        dir.path(),
+        20.0,
+        "model",
+    );
     let base = json!({"layers": 3, "velocity_mm_s": 150, "layer_um": 40});
     let cases = [
         (json!({"monitor": {"bin_mm": 0}}), "monitor.bin_mm = 0"),
@@ -292,7 +298,12 @@ fn bad_monitor_and_simulator_settings_are_refused_and_queue_nothing() {
 #[test]
 fn a_long_print_with_the_monitor_running_loses_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 20.0);
+    let d = Daemon::start_with(
+        &common::analytic_config(dir.path()),
+        dir.path(),
+        20.0,
+        "model",
+    );
     let layers_n = std::env::var("MONITOR_LONG_LAYERS")
         .ok()
         .and_then(|v| v.parse().ok())

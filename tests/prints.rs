@@ -20,7 +20,12 @@ fn post(d: &Daemon, path: &str) -> reqwest::blocking::Response {
 #[test]
 fn a_five_layer_print_records_five_traces_linked_to_it() {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 5.0);
+    let d = Daemon::start_with(
+        &common::analytic_config(dir.path()),
+        dir.path(),
+        5.0,
+        "model",
+    );
     let r = d.post_json(
         "/api/v1/prints",
         &json!({"layers": 5, "velocity_mm_s": 150, "layer_um": 40}),
@@ -82,7 +87,12 @@ fn a_five_layer_print_records_five_traces_linked_to_it() {
 #[test]
 fn pause_holds_the_machine_at_rest_resume_rearms_the_dwell_and_cancel_stops_a_layer() {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 5.0);
+    let d = Daemon::start_with(
+        &common::analytic_config(dir.path()),
+        dir.path(),
+        5.0,
+        "model",
+    );
     let r = d.post_json(
         "/api/v1/prints",
         &json!({"layers": 4, "velocity_mm_s": 150, "layer_um": 40, "dwell_s": 0.3}),
@@ -145,7 +155,12 @@ fn pause_holds_the_machine_at_rest_resume_rearms_the_dwell_and_cancel_stops_a_la
 #[test]
 fn queued_recoats_run_in_order_and_stop_clears_the_queue() {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 5.0);
+    let d = Daemon::start_with(
+        &common::analytic_config(dir.path()),
+        dir.path(),
+        5.0,
+        "model",
+    );
     let queue = |v: u32| {
         let r = d.post_json(
             "/api/v1/recoats",
@@ -195,7 +210,12 @@ fn queued_recoats_run_in_order_and_stop_clears_the_queue() {
 #[test]
 fn queued_jobs_wait_for_a_direct_recoat_in_progress() {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), 5.0);
+    let d = Daemon::start_with(
+        &common::analytic_config(dir.path()),
+        dir.path(),
+        5.0,
+        "model",
+    );
     let start = |body: Value| {
         let r = d.post_json("/api/v1/recoats", &body);
         assert_eq!(r.status(), 202);

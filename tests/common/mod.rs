@@ -77,6 +77,31 @@ pub fn default_config() -> PathBuf {
     root().join("config/default.toml")
 }
 
+/// `config` (a configuration file's text) with the simulated bed's forces
+/// from the closed-form heap model (`sim.powder.model = "analytic"`)
+/// instead of DEM windows. For tests whose verdicts are sized to a
+/// deterministic plant: the layer monitor's on 40 µm layers, thinner than
+/// the medium powder's largest grains, where a DEM window's shear is a few
+/// particle events (its mean varies tenfold between seeds and its spread
+/// exceeds its mean; docs/dem.md). The DEM path of the machine is covered
+/// by the recoat-cycle and DEM daemon tests.
+pub fn with_analytic_powder(config: &str) -> String {
+    assert!(
+        config.contains("\nmodel = \"dem\""),
+        "default.toml no longer sets sim.powder.model = \"dem\""
+    );
+    config.replacen("\nmodel = \"dem\"", "\nmodel = \"analytic\"", 1)
+}
+
+/// Writes `dir/analytic.toml`, the default configuration with
+/// [`with_analytic_powder`], and returns its path.
+pub fn analytic_config(dir: &std::path::Path) -> PathBuf {
+    let text = std::fs::read_to_string(default_config()).unwrap();
+    let p = dir.join("analytic.toml");
+    std::fs::write(&p, with_analytic_powder(&text)).unwrap();
+    p
+}
+
 /// Writes `dir/auth.toml`: the default configuration with API tokens
 /// (name, role, token; the file keeps their SHA-256) and returns its path.
 pub fn config_with_tokens(dir: &std::path::Path, tokens: &[(&str, &str, &str)]) -> PathBuf {
