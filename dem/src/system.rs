@@ -169,6 +169,30 @@ impl View {
     }
 }
 
+/// Walks two rows sorted by partner, `old` (its partner read by `key`) and
+/// `new`, and calls `hit(a, b)` for each partner in both, with its position
+/// in each.
+fn for_shared_partners<T>(
+    old: &[T],
+    key: impl Fn(&T) -> u32,
+    new: &[u32],
+    mut hit: impl FnMut(usize, usize),
+) {
+    let (mut a, mut b) = (0, 0);
+    while a < old.len() && b < new.len() {
+        let (ja, jb) = (key(&old[a]), new[b]);
+        if ja == jb {
+            hit(a, b);
+            a += 1;
+            b += 1;
+        } else if ja < jb {
+            a += 1;
+        } else {
+            b += 1;
+        }
+    }
+}
+
 /// `internal` in the caller's numbering: element `e` is `internal[slot[e]]`.
 fn gather<T: Copy>(internal: &[T], slot: &[u32]) -> Vec<T> {
     slot.iter().map(|&k| internal[k as usize]).collect()
@@ -680,26 +704,17 @@ impl Simulation {
                 self.old_offsets[i] as usize,
                 self.old_offsets[i + 1] as usize,
             );
-            if a0 == a1 {
-                continue;
-            }
             let (b0, b1) = (
                 self.nlist.offsets[i] as usize,
                 self.nlist.offsets[i + 1] as usize,
             );
-            let (mut a, mut b) = (a0, b0);
-            while a < a1 && b < b1 {
-                let (ja, jb) = (self.old_neighbors[a], self.nlist.neighbors[b]);
-                if ja == jb {
-                    self.pair_hist_new[b] = self.pair_hist[a];
-                    a += 1;
-                    b += 1;
-                } else if ja < jb {
-                    a += 1;
-                } else {
-                    b += 1;
-                }
-            }
+            let (old, new) = (&self.pair_hist, &mut self.pair_hist_new);
+            for_shared_partners(
+                &self.old_neighbors[a0..a1],
+                |&j| j,
+                &self.nlist.neighbors[b0..b1],
+                |a, b| new[b0 + b] = old[a0 + a],
+            );
         }
     }
 
@@ -734,34 +749,31 @@ impl Simulation {
             }
         }
         for i in 0..n {
-            let old = &mut filed[start[i] as usize..start[i + 1] as usize];
-            if old.is_empty() {
+            let rows = &mut filed[start[i] as usize..start[i + 1] as usize];
+            if rows.is_empty() {
                 continue;
             }
-            old.sort_unstable_by_key(|e| e.0);
+            rows.sort_unstable_by_key(|e| e.0);
             let (b0, b1) = (
                 self.nlist.offsets[i] as usize,
                 self.nlist.offsets[i + 1] as usize,
             );
-            let (mut a, mut b) = (0, b0);
-            while a < old.len() && b < b1 {
-                let (ja, jb) = (old[a].0, self.nlist.neighbors[b]);
-                if ja == jb {
-                    let mut h = self.pair_hist[old[a].1 as usize];
-                    if old[a].2 {
+            let (old, new) = (&self.pair_hist, &mut self.pair_hist_new);
+            for_shared_partners(
+                rows,
+                |e| e.0,
+                &self.nlist.neighbors[b0..b1],
+                |a, b| {
+                    let (_, slot, swapped) = rows[a];
+                    let mut h = old[slot as usize];
+                    if swapped {
                         h[0] = -h[0];
                         h[1] = -h[1];
                         h[2] = -h[2];
                     }
-                    self.pair_hist_new[b] = h;
-                    a += 1;
-                    b += 1;
-                } else if ja < jb {
-                    a += 1;
-                } else {
-                    b += 1;
-                }
-            }
+                    new[b0 + b] = h;
+                },
+            );
         }
     }
 
