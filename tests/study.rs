@@ -454,6 +454,12 @@ fn the_shipped_studies_are_valid() {
         ("velocity-reduced.toml", 32),
         ("layer-thickness.toml", 140),
         ("velocity.toml", 120),
+        ("funnel-2500.toml", 8),
+        ("funnel-2500-between.toml", 12),
+        ("funnel-2500-cohesive.toml", 4),
+        ("window-convergence.toml", 18),
+        ("window-convergence-free.toml", 18),
+        ("layer-thickness-converged.toml", 48),
     ] {
         let s = recoater::study::Study::load(&dir.join(file)).unwrap_or_else(|f| panic!("{f}"));
         assert_eq!(s.tasks().unwrap().len(), tasks, "{file}");
