@@ -19,8 +19,9 @@
 //! or fails, never by chance on a rerun. What it can detect follows from
 //! the scatter: the tiny default heap's angle varies by some 10° from seed
 //! to seed, so only a shift of the mean angle above about 15° fails it;
-//! packing above about 0.04 (a sixth) and the blade force above a third
-//! (measured scatter in `docs/dem.md`, "Statistical equivalence").
+//! packing above about 0.045 (a fifth) and the blade force above about
+//! 0.33 mN/m (a quarter) (measured scatter in `docs/dem.md`, "Statistical
+//! equivalence between builds").
 //!
 //! `DEM_EQUIVALENCE_WRITE=1` writes the baseline from the build under test
 //! instead of comparing (how the stored file was made, on the previous
