@@ -25,22 +25,56 @@ pub struct Domain {
     pub periodic: [bool; 3],
 }
 
+/// A domain's periods in the form the pair loop wants them: a
+/// non-periodic axis has an infinite half-period, so that
+/// [`Images::delta`] treats every axis alike, without a branch on which
+/// are periodic.
+#[derive(Debug, Clone, Copy)]
+pub struct Images {
+    period: [f64; 3],
+    /// Half the period on periodic axes, infinity on the others.
+    half: [f64; 3],
+}
+
+impl Images {
+    /// The minimum-image separation a − b: on a periodic axis the
+    /// separation is moved by one period when it exceeds half of one.
+    #[inline(always)]
+    pub fn delta(&self, a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+        std::array::from_fn(|k| {
+            let d = a[k] - b[k];
+            let (l, h) = (self.period[k], self.half[k]);
+            if d > h {
+                d - l
+            } else if d < -h {
+                d + l
+            } else {
+                d
+            }
+        })
+    }
+}
+
 impl Domain {
     /// The minimum-image separation a − b.
     #[inline]
     pub fn delta(&self, a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-        let mut d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-        for (k, dk) in d.iter_mut().enumerate() {
-            if self.periodic[k] {
-                let l = self.hi[k] - self.lo[k];
-                if *dk > 0.5 * l {
-                    *dk -= l;
-                } else if *dk < -0.5 * l {
-                    *dk += l;
+        self.images().delta(a, b)
+    }
+
+    /// The periods, for [`Images::delta`].
+    pub fn images(&self) -> Images {
+        let period: [f64; 3] = std::array::from_fn(|k| self.hi[k] - self.lo[k]);
+        Images {
+            half: std::array::from_fn(|k| {
+                if self.periodic[k] {
+                    0.5 * period[k]
+                } else {
+                    f64::INFINITY
                 }
-            }
+            }),
+            period,
         }
-        d
     }
 
     /// Wraps a position into the box along the periodic axes.

@@ -887,7 +887,7 @@ impl Simulation {
             self.chunk_wall_force.resize_with(chunks, Vec::new);
         }
         let dt = self.cfg.dt_s;
-        let domain = self.cfg.domain;
+        let images = self.cfg.domain.images();
         let model = self.cfg.contact;
         let reach_extra = model.adhesion_cutoff_m;
         let (pos, vpred, wpred, radius, mass, active, walls) = (
@@ -962,6 +962,8 @@ impl Simulation {
             w.wforce.clear();
             w.wforce.resize(nw, [0.0; 3]);
             w.acc.iter_mut().for_each(|a| *a = Accum::default());
+            // Separations and squared distances of up to 64 listed partners.
+            let mut seps = [[0.0f64; 4]; 64];
             for i in lo..hi {
                 if !active[i] {
                     continue;
@@ -970,43 +972,63 @@ impl Simulation {
                 let mut fi = [0.0; 3];
                 let mut ti = [0.0; 3];
                 let (r0, r1) = (offsets[i] as usize, offsets[i + 1] as usize);
-                for k in r0..r1 {
-                    let j = neighbors[k] as usize;
-                    let h = &mut w.hist[k - base];
-                    let d = domain.delta(pi, pos[j]);
-                    let dist2 = dot(d, d);
-                    if dist2 >= reach2[k] {
-                        *h = [0.0; 6];
-                        continue;
+                for k0 in (r0..r1).step_by(64) {
+                    let m = (r1 - k0).min(64);
+                    // Whether a listed pair is in reach is a coin toss to
+                    // the branch predictor, so the test is a bit mask taken
+                    // without a branch; the pairs in reach are then
+                    // visited bit by bit, in list order.
+                    let mut reach = 0u64;
+                    for (t, sep) in seps[..m].iter_mut().enumerate() {
+                        let k = k0 + t;
+                        let d = images.delta(pi, pos[neighbors[k] as usize]);
+                        let dist2 = dot(d, d);
+                        *sep = [d[0], d[1], d[2], dist2];
+                        reach |= u64::from(dist2 < reach2[k]) << t;
                     }
-                    let pc = &consts[k];
-                    let rj = radius[j];
-                    let dist = dist2.sqrt();
-                    let nrm = scale(d, 1.0 / dist);
-                    let (vj, wj) = (vpred[j], wpred[j]);
-                    let spin = add(scale(wi, ri), scale(wj, rj));
-                    let v_rel = sub(sub(vi, vj), cross(spin, nrm));
-                    let st = ContactState {
-                        n: nrm,
-                        overlap_m: ri + rj - dist,
-                        v_rel,
-                        omega_rel: sub(wi, wj),
-                    };
-                    let cf = model.interact(&model.particle, pc, &st, h, dt);
-                    fi = add(fi, cf.force);
-                    ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
-                    let fj = scale(cf.force, -1.0);
-                    let tj = sub(scale(cf.lever, -rj), cf.rolling_torque);
-                    if j < hi {
-                        let a = &mut w.acc[j - lo];
-                        a.f = add(a.f, fj);
-                        a.t = add(a.t, tj);
-                    } else {
-                        w.spill[j / cl].push(Spill {
-                            j: j as u32,
-                            f: fj,
-                            t: tj,
-                        });
+                    let all = u64::MAX >> (64 - m);
+                    let mut apart = !reach & all;
+                    while apart != 0 {
+                        w.hist[k0 + apart.trailing_zeros() as usize - base] = [0.0; 6];
+                        apart &= apart - 1;
+                    }
+                    while reach != 0 {
+                        let t = reach.trailing_zeros() as usize;
+                        reach &= reach - 1;
+                        let k = k0 + t;
+                        let j = neighbors[k] as usize;
+                        let h = &mut w.hist[k - base];
+                        let [dx, dy, dz, dist2] = seps[t];
+                        let d = [dx, dy, dz];
+                        let pc = &consts[k];
+                        let rj = radius[j];
+                        let dist = dist2.sqrt();
+                        let nrm = scale(d, 1.0 / dist);
+                        let (vj, wj) = (vpred[j], wpred[j]);
+                        let spin = add(scale(wi, ri), scale(wj, rj));
+                        let v_rel = sub(sub(vi, vj), cross(spin, nrm));
+                        let st = ContactState {
+                            n: nrm,
+                            overlap_m: ri + rj - dist,
+                            v_rel,
+                            omega_rel: sub(wi, wj),
+                        };
+                        let cf = model.interact(&model.particle, pc, &st, h, dt);
+                        fi = add(fi, cf.force);
+                        ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
+                        let fj = scale(cf.force, -1.0);
+                        let tj = sub(scale(cf.lever, -rj), cf.rolling_torque);
+                        if j < hi {
+                            let a = &mut w.acc[j - lo];
+                            a.f = add(a.f, fj);
+                            a.t = add(a.t, tj);
+                        } else {
+                            w.spill[j / cl].push(Spill {
+                                j: j as u32,
+                                f: fj,
+                                t: tj,
+                            });
+                        }
                     }
                 }
                 let (c0, c1) = (wall_offsets[i] as usize, wall_offsets[i + 1] as usize);
