@@ -571,13 +571,9 @@ pub fn run(cmd: &DemCmd) -> Result<String, Failure> {
             write_atomic(&out.join("metrics.json"), &json)?;
             write_atomic(&out.join("profile.csv"), &profile_csv(&r.profile))?;
             Ok(format!(
-                "angle of repose {:.1}° (flanks {}), steepest slope {:.1}°, fixed-base {:.1}°, {}, {}, {} of {} particles on the platform, {:.1} s",
+                "angle of repose {:.1}° ({}), steepest slope {:.1}°, fixed-base {:.1}°, {}, {}, {} of {} particles on the platform, {:.1} s",
                 r.angle_deg,
-                r.flanks_deg
-                    .iter()
-                    .map(|a| format!("{a:.1}°"))
-                    .collect::<Vec<_>>()
-                    .join(", "),
+                flank_summary(&r.flanks_deg),
                 r.steepest_deg,
                 r.base_angle_deg,
                 if r.complete {
@@ -611,8 +607,40 @@ fn profile_csv(profile: &[(f64, f64)]) -> Vec<u8> {
     out.into_bytes()
 }
 
+/// The flank lines of a funnel heap for the summary line: each angle, or
+/// `none` for a side with no flank below 85 % of the peak (a cohesive
+/// block whose top reaches a platform edge), in which case the mean is
+/// the other side's alone, often the plateau, and the line says so.
+fn flank_summary(flanks: &[f64]) -> String {
+    let list = flanks
+        .iter()
+        .map(|a| {
+            if a.is_finite() {
+                format!("{a:.1}°")
+            } else {
+                "none".to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join(", ");
+    if flanks.iter().all(|a| a.is_finite()) {
+        format!("flanks {list}")
+    } else {
+        format!(
+            "flanks {list}; NOT A CONE: a side has no flank below 85 % of the peak, so the line is the other side's alone; compare the fixed-base angle"
+        )
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_heap_without_a_second_flank_is_named_not_a_cone() {
+        assert_eq!(flank_summary(&[28.34, 34.06]), "flanks 28.3°, 34.1°");
+        let s = flank_summary(&[1.2, f64::NAN]);
+        assert!(s.starts_with("flanks 1.2°, none; NOT A CONE"), "{s}");
+    }
+
     use super::*;
     use clap::{CommandFactory, Parser};
     use dem::{ScenarioKind, Settings, SizeSpec};
