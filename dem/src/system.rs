@@ -56,13 +56,16 @@ pub struct StageTimes {
 
 /// A chunk of a per-particle vector array.
 type Vecs<'a> = &'a mut [[f64; 3]];
-/// One chunk's share of the drift: index, (((((position, velocity),
+/// One chunk's share of the drift: index, ((((((position, velocity),
 /// angular velocity), predicted velocity), predicted angular velocity),
-/// largest squared displacement).
+/// accumulators), largest squared displacement).
 type DriftChunk<'a> = (
     usize,
     (
-        ((((Vecs<'a>, Vecs<'a>), Vecs<'a>), Vecs<'a>), Vecs<'a>),
+        (
+            ((((Vecs<'a>, Vecs<'a>), Vecs<'a>), Vecs<'a>), Vecs<'a>),
+            &'a mut [Accum],
+        ),
         &'a mut f64,
     ),
 );
@@ -129,6 +132,9 @@ pub struct Simulation {
     chunk_disp2: Vec<f64>,
     dirty: bool,
     forces_valid: bool,
+    /// The last step's forces still lack the spilled pair forces and its
+    /// second half kick (only between the steps of one `run`).
+    kick_pending: bool,
     time_s: f64,
     steps: u64,
     times: StageTimes,
@@ -215,6 +221,42 @@ fn chunk_len(n: usize) -> usize {
     n.div_ceil(chunks).max(1)
 }
 
+/// Adds to chunk `t` (its accumulators `a`, the first at particle `lo`)
+/// the forces the earlier chunks found on its particles: chunk by chunk in
+/// order, each in the order found, so that the sums do not depend on how
+/// the chunks were scheduled.
+#[inline]
+fn add_spills(spills: &[Vec<Vec<Spill>>], t: usize, lo: usize, a: &mut [Accum]) {
+    for from in &spills[..t.min(spills.len())] {
+        let Some(mine) = from.get(t) else { continue };
+        for s in mine {
+            debug_assert!((lo..lo + a.len()).contains(&(s.j as usize)));
+            let e = &mut a[s.j as usize - lo];
+            e.f = add(e.f, s.f);
+            e.t = add(e.t, s.t);
+        }
+    }
+}
+
+/// What a half kick needs of one free particle.
+struct Kick {
+    ext: [f64; 3],
+    inv_mass: f64,
+    inv_inertia: f64,
+    g: [f64; 3],
+    dt: f64,
+}
+
+impl Kick {
+    /// The second half kick of velocity Verlet with the step's forces `a`.
+    #[inline(always)]
+    fn second_half(&self, a: &Accum, v: &mut [f64; 3], w: &mut [f64; 3]) {
+        let acc_lin = add(scale(add(a.f, self.ext), self.inv_mass), self.g);
+        *v = add(*v, scale(acc_lin, 0.5 * self.dt));
+        *w = add(*w, scale(a.t, 0.5 * self.dt * self.inv_inertia));
+    }
+}
+
 impl Simulation {
     /// An empty system of particles of material density `density_kg_m3`.
     ///
@@ -260,6 +302,7 @@ impl Simulation {
             chunk_disp2: Vec::new(),
             dirty: true,
             forces_valid: false,
+            kick_pending: false,
             time_s: 0.0,
             steps: 0,
             times: StageTimes::default(),
@@ -545,8 +588,10 @@ impl Simulation {
 
     /// Advances `n` steps.
     pub fn run(&mut self, n: u64) {
-        for _ in 0..n {
-            self.step();
+        // Within a run each step's second half kick waits for the next
+        // step's first, so that the two share one pass over the particles.
+        for k in 0..n {
+            self.advance(k + 1 < n);
         }
     }
 
@@ -555,6 +600,12 @@ impl Simulation {
     /// springs see the velocity predicted at the end of the step), second
     /// half kick.
     pub fn step(&mut self) {
+        self.advance(false);
+    }
+
+    /// One step; with `defer` the second half kick is left to the next
+    /// call, which must follow at once.
+    fn advance(&mut self, defer: bool) {
         if !self.forces_valid {
             self.vpred.clone_from(&self.vel);
             self.wpred.clone_from(&self.omega);
@@ -564,7 +615,8 @@ impl Simulation {
             self.forces_valid = true;
         }
         let t0 = Instant::now();
-        self.kick_drift();
+        let finish = std::mem::take(&mut self.kick_pending);
+        self.kick_drift(finish);
         let dt = self.cfg.dt_s;
         for w in &mut self.walls {
             w.advance(dt);
@@ -574,7 +626,11 @@ impl Simulation {
         let t2 = Instant::now();
         self.compute_forces();
         let t3 = Instant::now();
-        self.finish_forces(true);
+        if defer {
+            self.kick_pending = true;
+        } else {
+            self.finish_forces(true);
+        }
         let t4 = Instant::now();
         self.times.integrate_s += (t1 - t0).as_secs_f64() + (t4 - t3).as_secs_f64();
         self.times.neighbor_s += (t2 - t1).as_secs_f64();
@@ -807,7 +863,12 @@ impl Simulation {
         self.walls_changed = false;
     }
 
-    fn kick_drift(&mut self) {
+    /// The first half kick and the drift. With `finish`, the previous
+    /// step's forces are completed first (the forces that crossed chunks
+    /// added, then its second half kick): the arithmetic of
+    /// [`Simulation::finish_forces`] followed by this, in one pass over
+    /// the particles instead of two.
+    fn kick_drift(&mut self, finish: bool) {
         let n = self.pos.len();
         let par = self.parallel(n);
         let cl = chunk_len(n);
@@ -817,32 +878,31 @@ impl Simulation {
         let g = self.cfg.gravity_m_s2;
         let domain = self.cfg.domain;
         let nlist = &self.nlist;
-        let (inv_mass, inv_inertia, ext, fixed, active, acc) = (
+        let spills = &self.spills;
+        let (inv_mass, inv_inertia, ext, fixed, active) = (
             &self.inv_mass,
             &self.inv_inertia,
             &self.ext_force,
             &self.fixed,
             &self.active,
-            &self.acc,
         );
-        let pos = &mut self.pos;
-        let vel = &mut self.vel;
-        let omega = &mut self.omega;
-        let vpred = &mut self.vpred;
-        let wpred = &mut self.wpred;
-        let disp = &mut self.chunk_disp2;
-        let mut work: Vec<_> = pos
+        let mut work: Vec<_> = self
+            .pos
             .chunks_mut(cl)
-            .zip(vel.chunks_mut(cl))
-            .zip(omega.chunks_mut(cl))
-            .zip(vpred.chunks_mut(cl))
-            .zip(wpred.chunks_mut(cl))
-            .zip(disp.iter_mut())
+            .zip(self.vel.chunks_mut(cl))
+            .zip(self.omega.chunks_mut(cl))
+            .zip(self.vpred.chunks_mut(cl))
+            .zip(self.wpred.chunks_mut(cl))
+            .zip(self.acc.chunks_mut(cl))
+            .zip(self.chunk_disp2.iter_mut())
             .enumerate()
             .collect();
         let f = |item: &mut DriftChunk<'_>| {
-            let (c, (((((p, v), w), vp), wp), d2)) = item;
+            let (c, ((((((p, v), w), vp), wp), acc), d2)) = item;
             let lo = *c * cl;
+            if finish {
+                add_spills(spills, *c, lo, acc);
+            }
             let mut worst = 0.0f64;
             for k in 0..p.len() {
                 let i = lo + k;
@@ -854,8 +914,18 @@ impl Simulation {
                     vp[k] = v[k];
                     wp[k] = w[k];
                 } else {
-                    let a = add(scale(add(acc[i].f, ext[i]), inv_mass[i]), g);
-                    let al = scale(acc[i].t, inv_inertia[i]);
+                    let kick = Kick {
+                        ext: ext[i],
+                        inv_mass: inv_mass[i],
+                        inv_inertia: inv_inertia[i],
+                        g,
+                        dt,
+                    };
+                    if finish {
+                        kick.second_half(&acc[k], &mut v[k], &mut w[k]);
+                    }
+                    let a = add(scale(add(acc[k].f, kick.ext), kick.inv_mass), g);
+                    let al = scale(acc[k].t, kick.inv_inertia);
                     let vh = add(v[k], scale(a, 0.5 * dt));
                     let wh = add(w[k], scale(al, 0.5 * dt));
                     p[k] = add(p[k], scale(vh, dt));
@@ -1083,7 +1153,6 @@ impl Simulation {
         let n = self.pos.len();
         let par = self.parallel(n);
         let cl = chunk_len(n);
-        let chunks = n.div_ceil(cl);
         let dt = self.cfg.dt_s;
         let g = self.cfg.gravity_m_s2;
         let spills = &self.spills;
@@ -1107,17 +1176,7 @@ impl Simulation {
             let (t, ((a, v), w)) = item;
             let t = *t;
             let lo = t * cl;
-            let hi = lo + a.len();
-            // Chunk by chunk in order, each in the order found: the sums do
-            // not depend on how the chunks were scheduled.
-            for from in &spills[..t.min(chunks)] {
-                for s in &from[t] {
-                    debug_assert!((lo..hi).contains(&(s.j as usize)));
-                    let e = &mut a[s.j as usize - lo];
-                    e.f = add(e.f, s.f);
-                    e.t = add(e.t, s.t);
-                }
-            }
+            add_spills(spills, t, lo, a);
             if !kick {
                 return;
             }
@@ -1126,9 +1185,14 @@ impl Simulation {
                 if !active[i] || fixed[i] {
                     continue;
                 }
-                let acc_lin = add(scale(add(a[k].f, ext[i]), inv_mass[i]), g);
-                v[k] = add(v[k], scale(acc_lin, 0.5 * dt));
-                w[k] = add(w[k], scale(a[k].t, 0.5 * dt * inv_inertia[i]));
+                let kick = Kick {
+                    ext: ext[i],
+                    inv_mass: inv_mass[i],
+                    inv_inertia: inv_inertia[i],
+                    g,
+                    dt,
+                };
+                kick.second_half(&a[k], &mut v[k], &mut w[k]);
             }
         };
         if par {
