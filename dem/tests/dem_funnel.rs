@@ -4,6 +4,12 @@
 //! 3 d_max deep, seeds 1 and 2, the funnel raised at 20 mm/s. About
 //! 3,000–4,700 particles and 25–45 s per heap on one core.
 //!
+//! A slab reads steeper than the full square platform in 3-D (docs/dem.md,
+//! "The slab against the 3-D heap"), so the slab heaps guard the trend and
+//! the thesis's angles on the slab's own terms, and one 3-D heap (about
+//! 14,000 particles, 5 minutes on one core) guards the comparison that
+//! matters: the coarse powder's 3-D heap against the thesis's 33°.
+//!
 //! The coarse powder stands for the thesis's three powders by its granular
 //! Bond number Bo = 6γ/(ρ g d²) (docs/dem.md, "What a Bond-number
 //! equivalent does and does not keep"): at γ0 it is itself (Bo 2.7), at
@@ -13,16 +19,25 @@
 
 use dem::{FunnelResult, FunnelSettings, PowderSettings, run_funnel};
 
-/// One heap of the coarse powder at `surface_energy` × γ0.
+/// One slab heap of the coarse powder at `surface_energy` × γ0.
 fn heap(surface_energy: f64, seed: u64) -> FunnelResult {
+    run(surface_energy, seed, false)
+}
+
+/// One heap of the coarse powder at `surface_energy` × γ0, on a slab
+/// 3 d_max deep or (`square`) the full platform in 3-D.
+fn run(surface_energy: f64, seed: u64, square: bool) -> FunnelResult {
     let s = FunnelSettings {
         lift_velocity_mm_s: 20.0,
+        square,
         common: PowderSettings {
             powder: "45-106".into(),
             surface_energy,
-            width_um: Some(318.0),
+            width_um: (!square).then_some(318.0),
             seed,
-            threads: 1,
+            // The 3-D heap is the long one: two threads (the results do
+            // not depend on the thread count).
+            threads: if square { 2 } else { 1 },
             ..PowderSettings::DEFAULT
         },
         ..FunnelSettings::DEFAULT
@@ -104,4 +119,25 @@ fn coarse_powder_heaps_read_the_thesis_angles_and_steepen_with_cohesion() {
         base(&medium),
         base(&coarse)
     );
+}
+
+#[test]
+fn coarse_powder_3d_heap_meets_the_thesis_angle() {
+    // The thesis's measure of its heaps is the steepest slope of each
+    // side (5.5.2): 33 ± 1.6° over 16 tests for the coarse powder. Four
+    // seeds in 3-D read 35.1 ± 1.0° (steepest) and 31.9 ± 0.3°
+    // (fixed-base); seed 1 reads 37.8° and 32.7°. Asserted: both within
+    // ±5° of 33°, and the heap complete and at rest.
+    let r = run(1.0, 1, true);
+    assert!(r.complete && r.settled, "complete and at rest");
+    assert_eq!(r.flanks_deg.len(), 4, "two side views, two flanks each");
+    for (name, a) in [
+        ("steepest slope", r.steepest_deg),
+        ("fixed-base angle", r.base_angle_deg),
+    ] {
+        assert!(
+            (a - 33.0).abs() <= 5.0,
+            "3-D heap's {name} {a:.1}° against the thesis's 33 ± 5°"
+        );
+    }
 }
