@@ -248,10 +248,16 @@ struct Kick {
 }
 
 impl Kick {
+    /// Linear acceleration under the forces `a`, external force and gravity.
+    #[inline(always)]
+    fn linear(&self, a: &Accum) -> [f64; 3] {
+        add(scale(add(a.f, self.ext), self.inv_mass), self.g)
+    }
+
     /// The second half kick of velocity Verlet with the step's forces `a`.
     #[inline(always)]
     fn second_half(&self, a: &Accum, v: &mut [f64; 3], w: &mut [f64; 3]) {
-        let acc_lin = add(scale(add(a.f, self.ext), self.inv_mass), self.g);
+        let acc_lin = self.linear(a);
         *v = add(*v, scale(acc_lin, 0.5 * self.dt));
         *w = add(*w, scale(a.t, 0.5 * self.dt * self.inv_inertia));
     }
@@ -924,7 +930,7 @@ impl Simulation {
                     if finish {
                         kick.second_half(&acc[k], &mut v[k], &mut w[k]);
                     }
-                    let a = add(scale(add(acc[k].f, kick.ext), kick.inv_mass), g);
+                    let a = kick.linear(&acc[k]);
                     let al = scale(acc[k].t, kick.inv_inertia);
                     let vh = add(v[k], scale(a, 0.5 * dt));
                     let wh = add(w[k], scale(al, 0.5 * dt));

@@ -24,6 +24,12 @@ const CELLS: [usize; 3] = [16, 4, 64];
 const SPACING: f64 = 34e-6;
 
 fn run(threads: usize, renumber: bool) -> State {
+    run_as(threads, renumber, false)
+}
+
+/// The run, as one `Simulation::run` of all its steps or (`stepwise`) as
+/// one `Simulation::step` call per step.
+fn run_as(threads: usize, renumber: bool, stepwise: bool) -> State {
     let psd = SizeSpec::MEDIUM.fit();
     let domain = Domain {
         lo: [0.0, 0.0, -50e-6],
@@ -62,13 +68,27 @@ fn run(threads: usize, renumber: bool) -> State {
         sim.set_velocity(i, v);
     }
     assert!(sim.len() >= PARALLEL_MIN_PARTICLES);
-    sim.run(1500);
+    if stepwise {
+        for _ in 0..1500 {
+            sim.step();
+        }
+    } else {
+        sim.run(1500);
+    }
     (
         sim.positions().to_vec(),
         sim.velocities().to_vec(),
         sim.angular_velocities().to_vec(),
         sim.neighbor_builds(),
     )
+}
+
+/// Bit for bit the same positions, velocities and spins.
+fn same(a: &[[f64; 3]], b: &[[f64; 3]]) -> bool {
+    a.len() == b.len()
+        && a.iter()
+            .zip(b)
+            .all(|(x, y)| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()))
 }
 
 fn same_on_any_number_of_threads(renumber: bool) {
@@ -82,12 +102,6 @@ fn same_on_any_number_of_threads(renumber: bool) {
     assert!(one.2.iter().any(|w| w.iter().any(|c| c.abs() > 1.0)));
     for threads in [2, 3] {
         let other = run(threads, renumber);
-        let same = |a: &[[f64; 3]], b: &[[f64; 3]]| {
-            a.len() == b.len()
-                && a.iter()
-                    .zip(b)
-                    .all(|(x, y)| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()))
-        };
         assert!(
             same(&one.0, &other.0),
             "positions differ on {threads} threads"
@@ -134,4 +148,18 @@ fn renumbering_changes_only_the_rounding() {
             .fold(0.0f64, f64::max);
     eprintln!("largest difference: position {worst:.3e} m, spin {spin:.3e} rad/s");
     assert!(worst < 1e-12, "positions part by {worst:.3e} m");
+}
+
+#[test]
+fn one_run_is_the_same_as_its_steps_one_by_one() {
+    // Within a `run` each step's second half kick and the forces that
+    // crossed chunks are left to the next step's first pass; `step` alone
+    // ends with them. The two must give the same numbers bit for bit, on
+    // two threads, with rebuilds and renumbering along the way.
+    let whole = run_as(2, true, false);
+    let steps = run_as(2, true, true);
+    assert!(whole.3 >= 2, "rebuilt {} times", whole.3);
+    assert!(same(&whole.0, &steps.0), "positions differ");
+    assert!(same(&whole.1, &steps.1), "velocities differ");
+    assert!(same(&whole.2, &steps.2), "spins differ");
 }
