@@ -176,9 +176,9 @@ pub fn read_measured(path: &Path) -> Result<Vec<Measured>, CalibrateError> {
                 Some(s) => {
                     dem::SizeSpec::parse_sieve(s)
                         .map_err(|e| bad(line, format!("simulated_as: {e}")))?;
-                    s.to_string()
+                    powder_key(s)
                 }
-                None => p.clone(),
+                None => powder_key(&p),
             },
             gamma_factor: match factor.filter(|&i| !field(i).is_empty()) {
                 Some(i) => number(i, "gamma_factor", |v| v > 0.0, "> 0")?,
@@ -255,14 +255,16 @@ impl Curve {
 /// left out.
 type Runs = BTreeMap<(String, u64, u64), (f64, f64, Vec<f64>, usize)>;
 
-/// The DEM's side of the comparison, read from finished studies (runs of
-/// the same powder, surface energy and rolling resistance in several
-/// studies are pooled).
+/// The DEM's side of the comparison, read from finished studies and from
+/// single runs' directories (`recoater dem funnel … --out DIR`, which hold
+/// a `metrics.json`); runs of the same powder, surface energy and rolling
+/// resistance are pooled wherever they come from.
 ///
 /// # Errors
-/// [`CalibrateError::Study`] when a directory is not a study's;
-/// [`CalibrateError::Simulated`] when one does not sweep the surface
-/// energy or lacks the metric, or none has a finished run.
+/// [`CalibrateError::Study`] when a directory is neither a study's nor a
+/// run's; [`CalibrateError::Simulated`] when a study does not sweep the
+/// surface energy, a study or run lacks the metric, or none has a
+/// finished run.
 pub fn read_curves(dirs: &[PathBuf], metric: &str) -> Result<Vec<Curve>, CalibrateError> {
     let mut seen = std::collections::BTreeSet::new();
     for dir in dirs {
@@ -276,7 +278,11 @@ pub fn read_curves(dirs: &[PathBuf], metric: &str) -> Result<Vec<Curve>, Calibra
     }
     let mut groups = Runs::new();
     for dir in dirs {
-        read_runs(dir, metric, &mut groups)?;
+        if !dir.join("study.toml").exists() && dir.join("metrics.json").is_file() {
+            read_run(dir, metric, &mut groups)?;
+        } else {
+            read_runs(dir, metric, &mut groups)?;
+        }
     }
     let mut curves: Vec<Curve> = Vec::new();
     summarise(groups, &mut curves);
@@ -333,11 +339,11 @@ fn read_runs(dir: &Path, metric: &str, groups: &mut Runs) -> Result<(), Calibrat
         None => default,
     };
     for r in &progress.done {
-        let powder = match value(r, "powder") {
+        let powder = powder_key(&match value(r, "powder") {
             Some(toml::Value::String(s)) => s,
             Some(other) => other.to_string(),
             None => defaults.powder.clone(),
-        };
+        });
         let gamma = number(value(r, "surface_energy"), defaults.surface_energy);
         let rolling = number(value(r, "rolling"), defaults.rolling);
         if gamma.is_nan() || gamma <= 0.0 {
@@ -351,6 +357,69 @@ fn read_runs(dir: &Path, metric: &str, groups: &mut Runs) -> Result<(), Calibrat
             Some(&a) if complete && a.is_finite() => e.2.push(a),
             _ => e.3 += 1,
         }
+    }
+    Ok(())
+}
+
+/// One name for one sieve range, so that `coarse` in a study, `45-106`
+/// in the measured file and a run's `45–106 µm` sieve pool together.
+fn powder_key(name: &str) -> String {
+    match dem::SizeSpec::parse_sieve(name) {
+        Ok(dem::SizeSpec::Sieve { min_um, max_um, .. }) => format!("{min_um}-{max_um}"),
+        _ => name.trim().to_string(),
+    }
+}
+
+/// Adds the run in `dir` (a `metrics.json` written by `recoater dem
+/// funnel` or `repose`, with the parameters it ran) to `groups`.
+fn read_run(dir: &Path, metric: &str, groups: &mut Runs) -> Result<(), CalibrateError> {
+    let bad = |message: String| CalibrateError::Simulated {
+        dir: dir.display().to_string(),
+        message,
+    };
+    let path = dir.join("metrics.json");
+    let text = std::fs::read_to_string(&path).map_err(|source| CalibrateError::Read {
+        path: path.clone(),
+        source,
+    })?;
+    let run: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| bad(format!("metrics.json is not a run's metrics: {e}")))?;
+    let params = &run["params"];
+    let powder: dem::SizeSpec = serde_json::from_value(params["powder"].clone())
+        .map_err(|e| bad(format!("metrics.json: params.powder: {e}")))?;
+    let dem::SizeSpec::Sieve { min_um, max_um, .. } = powder else {
+        return Err(bad(
+            "metrics.json: the run's powder is not a sieve range, which the measured file names"
+                .into(),
+        ));
+    };
+    let contact = |key: &str| params["contact"][key].as_f64();
+    let (Some(gamma), Some(rolling)) =
+        (contact("surface_energy_ratio"), contact("rolling_friction"))
+    else {
+        return Err(bad(
+            "metrics.json: params.contact lacks surface_energy_ratio or rolling_friction (not a funnel or repose run)".into(),
+        ));
+    };
+    let Some(value) = run.get(metric) else {
+        return Err(bad(format!(
+            "metrics.json has no {metric} (not a funnel or repose run, or a repose run asked for a funnel metric)"
+        )));
+    };
+    if !(gamma.is_finite() && gamma > 0.0) {
+        return Ok(());
+    }
+    let e = groups
+        .entry((
+            format!("{min_um}-{max_um}"),
+            gamma.to_bits(),
+            rolling.to_bits(),
+        ))
+        .or_insert((gamma, rolling, Vec::new(), 0));
+    let complete = run.get("complete").and_then(serde_json::Value::as_bool) != Some(false);
+    match value.as_f64() {
+        Some(a) if complete && a.is_finite() => e.2.push(a),
+        _ => e.3 += 1,
     }
     Ok(())
 }

@@ -124,6 +124,79 @@ surface_energy = [0.25, 0.5]
         svg.starts_with("<svg") && svg.contains("15-45"),
         "{svg:.200}"
     );
+
+    // The same two heaps as single runs of `recoater dem funnel` (the
+    // study's flags on the command line, the powder named `medium`): the
+    // same angles bit for bit, the same fit from their directories, and
+    // with the study beside them every point pools two seeds.
+    let singles: Vec<PathBuf> = ["0.25", "0.5"]
+        .iter()
+        .map(|g| dir.path().join(format!("run-{g}")))
+        .collect();
+    let children: Vec<_> = ["0.25", "0.5"]
+        .iter()
+        .zip(&singles)
+        .map(|(g, run)| {
+            Command::new(env!("CARGO_BIN_EXE_recoater"))
+                .args([
+                    "dem",
+                    "funnel",
+                    "--powder",
+                    "medium",
+                    "--platform-um",
+                    "600",
+                    "--outlet-um",
+                    "240",
+                    "--width-um",
+                    "150",
+                    "--lift-velocity-mm-s",
+                    "20",
+                    "--relax-ms",
+                    "5",
+                    "--surface-energy",
+                    g,
+                    "--seed",
+                    "1",
+                    "--out",
+                    run.to_str().unwrap(),
+                ])
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for ((child, run), task_angle) in children.into_iter().zip(&singles).zip([a0, a1]) {
+        let o = child.wait_with_output().unwrap();
+        assert!(o.status.success(), "{}", text(&o));
+        let angle = json(&run.join("metrics.json"))["angle_deg"]
+            .as_f64()
+            .unwrap();
+        assert_eq!(angle.to_bits(), task_angle.to_bits(), "{}", run.display());
+    }
+    let fit_of = |dirs: &[&Path], out: &Path| {
+        let mut args = vec!["dem", "calibrate"];
+        args.extend(dirs.iter().map(|d| d.to_str().unwrap()));
+        args.extend([
+            "--measured",
+            measured.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let o = recoater(&args);
+        assert!(o.status.success(), "{}", text(&o));
+        json(&out.join("calibration.json"))
+    };
+    let from_runs = fit_of(&[&singles[0], &singles[1]], &dir.path().join("fit-runs"));
+    assert_eq!(from_runs["best"]["gamma_ratio"], c["best"]["gamma_ratio"]);
+    assert_eq!(from_runs["simulated"], c["simulated"]);
+    let pooled = fit_of(
+        &[&runs, &singles[0], &singles[1]],
+        &dir.path().join("fit-pooled"),
+    );
+    let points = pooled["simulated"][0]["points"].as_array().unwrap();
+    assert_eq!(points.len(), 2, "{pooled}");
+    assert!(points.iter().all(|p| p["n"] == 2), "{pooled}");
 }
 
 /// The angle a synthetic DEM gives: 40° + 8° per doubling of γ/γ0.
@@ -273,6 +346,9 @@ fn inputs_that_cannot_be_fitted_are_refused_by_name_and_nothing_is_written() {
         "surface_energy = [0.5, 1.0, 2.0]",
     );
     let good = "powder,angle_deg,sd_deg,n\n15-45,40,2,16\n";
+    let not_a_heap = dir.path().join("recoat-run");
+    std::fs::create_dir(&not_a_heap).unwrap();
+    write(&not_a_heap, "metrics.json", r#"{"phi": 0.4, "params": {}}"#);
     let cases: Vec<(String, &Path, &str)> = vec![
         (
             "powder,angle_deg,sd_deg,n\n15-45,95,2,16\n".into(),
@@ -318,6 +394,8 @@ fn inputs_that_cannot_be_fitted_are_refused_by_name_and_nothing_is_written() {
         ),
         // Not a study directory.
         (good.into(), dir.path(), "study.toml"),
+        // A run directory whose metrics are not a funnel's or repose's.
+        (good.into(), &not_a_heap, "params.powder"),
     ];
     for (k, (body, study, want)) in cases.iter().enumerate() {
         let measured = write(dir.path(), &format!("m{k}.csv"), body);

@@ -62,8 +62,10 @@ pub enum DemCmd {
 #[derive(Debug, Clone, clap::Args)]
 pub struct CalibrateArgs {
     /// Finished study directories (`recoater dem sweep … --out DIR`) of
-    /// the funnel or repose scenario that sweep `surface_energy`; runs of
-    /// the same powder, surface energy and rolling resistance are pooled.
+    /// the funnel or repose scenario that sweep `surface_energy`, or
+    /// single runs' directories (`recoater dem funnel … --out DIR`); runs
+    /// of the same powder, surface energy and rolling resistance are
+    /// pooled.
     #[arg(required = true)]
     pub studies: Vec<PathBuf>,
     /// Measured angles: CSV `powder,angle_deg,sd_deg,n[,simulated_as,gamma_factor]`
