@@ -19,7 +19,7 @@
 //! | `FUNNEL_DEPTH_UM` | 6 d_max | slab depth; `0` runs the full square platform in 3-D |
 //! | `FUNNEL_LIFT_MM_S` | `10` | funnel lift speed |
 //! | `FUNNEL_PLOT` | `docs/img/dem-funnel-convergence.svg` | the plot (`-`: none; needs a TrueType font) |
-//! | `FUNNEL_CSV` | — | table and plot from an earlier run's CSV, running nothing |
+//! | `FUNNEL_CSV` | — | table and plot from earlier runs' CSV, running nothing; several beds as `LABEL=PATH,LABEL=PATH` |
 //!
 //! Runs go one per core, each on one thread (results do not depend on the
 //! thread count).
@@ -65,8 +65,10 @@ fn mean_se(v: &[f64]) -> (f64, f64) {
     (m, (var / n).sqrt())
 }
 
-/// One point of the table: (platform µm, γ/γ0) and its runs.
+/// One point of the table: (bed, platform µm, γ/γ0) and its runs.
 struct Point {
+    /// The bed's label (`FUNNEL_CSV`'s `LABEL=`; empty for one bed).
+    bed: String,
     platform_um: f64,
     gamma: f64,
     runs: Vec<FunnelResult>,
@@ -91,27 +93,39 @@ impl Point {
 }
 
 fn plot(points: &[Point], gammas: &[f64], out: &Path) -> Result<(), Box<dyn std::error::Error>> {
-    let root = SVGBackend::new(out, (1000, 440)).into_drawing_area();
+    let root = SVGBackend::new(out, (1400, 460)).into_drawing_area();
     root.fill(&WHITE)?;
     let (title, body) = root.split_vertically(36);
     title.titled(
-        "Funnel angle of repose vs platform size, embedded DEM (mean ± standard error of the seeds)",
+        "Funnel angle of repose vs platform size, embedded DEM (mean ± standard error of the seeds; thesis dashed)",
         ("sans-serif", 17),
     )?;
-    let (left, right) = body.split_horizontally(500);
+    let panels = body.split_evenly((1, 3));
     let colours = [
         RGBColor(31, 90, 180),
         RGBColor(40, 150, 70),
         RGBColor(220, 90, 30),
         RGBColor(150, 40, 150),
     ];
+    let mut beds: Vec<&str> = Vec::new();
+    for p in points {
+        if !beds.contains(&p.bed.as_str()) {
+            beds.push(&p.bed);
+        }
+    }
     let x_max = points.iter().map(|p| p.platform_um).fold(0.0, f64::max) * 1.1e-3;
     type Get = fn(&Point) -> (f64, f64);
     let flank: Get = Point::angle;
+    let steepest: Get = Point::steepest;
     let base: Get = Point::base;
     for (area, label, get) in [
-        (&left, "flank angle, degrees", flank),
-        (&right, "fixed-base angle, degrees", base),
+        (&panels[0], "line through the flanks, degrees", flank),
+        (
+            &panels[1],
+            "steepest slope (the thesis's measure), degrees",
+            steepest,
+        ),
+        (&panels[2], "fixed-base angle, degrees", base),
     ] {
         let mut chart = ChartBuilder::on(area)
             .margin(12)
@@ -133,32 +147,45 @@ fn plot(points: &[Point], gammas: &[f64], out: &Path) -> Result<(), Box<dyn std:
                 c.mix(0.5).stroke_width(1),
             ))?;
         }
-        for (k, &g) in gammas.iter().enumerate() {
-            let c = colours[k % colours.len()];
-            let line: Vec<(f64, f64, f64)> = points
-                .iter()
-                .filter(|p| p.gamma == g)
-                .map(|p| {
-                    let (m, se) = get(p);
-                    (
-                        p.platform_um * 1e-3,
-                        m,
-                        if se.is_finite() { se } else { 0.0 },
-                    )
-                })
-                .filter(|q| q.1.is_finite())
-                .collect();
-            chart
-                .draw_series(LineSeries::new(
-                    line.iter().map(|q| (q.0, q.1)),
-                    c.stroke_width(2),
-                ))?
-                .label(format!("γ/γ0 = {g}"))
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], c.stroke_width(2)));
-            chart
-                .draw_series(line.iter().map(|&(x, m, se)| {
+        for (b, bed) in beds.iter().enumerate() {
+            for (k, &g) in gammas.iter().enumerate() {
+                let c = colours[k % colours.len()];
+                let line: Vec<(f64, f64, f64)> = points
+                    .iter()
+                    // A point whose every heap stayed incomplete has no
+                    // angle of repose; the table still lists it.
+                    .filter(|p| p.gamma == g && p.bed == *bed && p.runs.iter().any(|r| r.complete))
+                    .map(|p| {
+                        let (m, se) = get(p);
+                        (
+                            p.platform_um * 1e-3,
+                            m,
+                            if se.is_finite() { se } else { 0.0 },
+                        )
+                    })
+                    .filter(|q| q.1.is_finite())
+                    .collect();
+                if line.is_empty() {
+                    continue;
+                }
+                let name = if bed.is_empty() {
+                    format!("γ/γ0 = {g}")
+                } else {
+                    format!("{bed}, γ/γ0 = {g}")
+                };
+                // Solid for the first bed, dashed, then dotted.
+                let (dash, gap) = [(1000, 0), (8, 5), (2, 4)][b % 3];
+                let xy: Vec<(f64, f64)> = line.iter().map(|q| (q.0, q.1)).collect();
+                chart
+                    .draw_series(DashedLineSeries::new(xy, dash, gap, c.stroke_width(2)))?
+                    .label(name)
+                    .legend(move |(x, y)| {
+                        PathElement::new([(x, y), (x + 16, y)], c.stroke_width(2))
+                    });
+                chart.draw_series(line.iter().map(|&(x, m, se)| {
                     ErrorBar::new_vertical(x, m - se, m, m + se, c.filled(), 6)
                 }))?;
+            }
         }
         chart
             .configure_series_labels()
@@ -173,7 +200,7 @@ fn plot(points: &[Point], gammas: &[f64], out: &Path) -> Result<(), Box<dyn std:
 
 /// The runs of an earlier CSV (`FUNNEL_CSV`), with what the table and the
 /// plot use of each.
-fn read_csv(path: &Path) -> Vec<(usize, FunnelResult)> {
+fn read_csv(path: &Path) -> Vec<FunnelResult> {
     let text = std::fs::read_to_string(path)
         .unwrap_or_else(|e| panic!("FUNNEL_CSV {}: {e}", path.display()));
     let mut lines = text.lines();
@@ -234,7 +261,20 @@ fn read_csv(path: &Path) -> Vec<(usize, FunnelResult)> {
                 simulated_s: 0.0,
                 wall_time_s: num(10),
             };
-            (k, r)
+            r
+        })
+        .collect()
+}
+
+/// `FUNNEL_CSV`: one CSV, or several as `LABEL=PATH,LABEL=PATH` (one bed
+/// each, drawn as solid, dashed, dotted lines).
+fn read_csvs(list: &str) -> Vec<(String, FunnelResult)> {
+    list.split(',')
+        .flat_map(|item| {
+            let (label, path) = item.split_once('=').unwrap_or(("", item));
+            read_csv(Path::new(path.trim()))
+                .into_iter()
+                .map(move |r| (label.trim().to_string(), r))
         })
         .collect()
 }
@@ -283,12 +323,16 @@ fn main() {
     );
     let start = std::time::Instant::now();
     let next = AtomicUsize::new(0);
-    let done: Mutex<Vec<(usize, FunnelResult)>> = Mutex::new(Vec::new());
-    let from_csv = std::env::var_os("FUNNEL_CSV");
-    if let Some(path) = &from_csv {
-        // Table and plot again from an earlier run's CSV; nothing runs.
+    let done: Mutex<Vec<(usize, String, FunnelResult)>> = Mutex::new(Vec::new());
+    let from_csv = std::env::var("FUNNEL_CSV").ok();
+    if let Some(list) = &from_csv {
+        // Table and plot again from earlier runs' CSV; nothing runs.
         jobs.clear();
-        *done.lock().unwrap() = read_csv(Path::new(path));
+        *done.lock().unwrap() = read_csvs(list)
+            .into_iter()
+            .enumerate()
+            .map(|(k, (label, r))| (k, label, r))
+            .collect();
     }
     std::thread::scope(|s| {
         for _ in 0..cores.min(jobs.len()) {
@@ -308,23 +352,24 @@ fn main() {
                         r.particles,
                         r.wall_time_s
                     );
-                    done.lock().unwrap().push((k, r));
+                    done.lock().unwrap().push((k, String::new(), r));
                 }
             });
         }
     });
     let wall = start.elapsed().as_secs_f64();
     let mut done = done.into_inner().unwrap();
-    done.sort_by_key(|(k, _)| *k);
+    done.sort_by_key(|(k, _, _)| *k);
     let mut points: Vec<Point> = Vec::new();
-    for (_, r) in done {
+    for (_, bed, r) in done {
         let (l, g) = (r.params.platform_um, r.params.contact.surface_energy_ratio);
         match points
             .iter_mut()
-            .find(|p| p.platform_um == l && p.gamma == g)
+            .find(|p| p.bed == bed && p.platform_um == l && p.gamma == g)
         {
             Some(p) => p.runs.push(r),
             None => points.push(Point {
+                bed,
                 platform_um: l,
                 gamma: g,
                 runs: vec![r],
@@ -354,7 +399,7 @@ fn main() {
         }
     }
     let csv_path = match &from_csv {
-        Some(path) => Path::new(path).to_path_buf(),
+        Some(list) => Path::new(list).to_path_buf(),
         None => {
             let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/dem-funnel.csv");
             if let Some(dir) = path.parent() {
@@ -365,16 +410,17 @@ fn main() {
         }
     };
     println!(
-        "| platform µm | outlet µm | γ/γ0 | flank angle ° | steepest slope ° | fixed-base angle ° | incomplete | particles | wall s (mean per run, one core) |"
+        "| bed | platform µm | outlet µm | γ/γ0 | flank angle ° | steepest slope ° | fixed-base angle ° | incomplete | particles | wall s (mean per run, one core) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for p in &points {
         let (a, ase) = p.angle();
         let (st, stse) = p.steepest();
         let (b, bse) = p.base();
         let n = p.runs.len() as f64;
         println!(
-            "| {:.0} | {:.0} | {} | {a:.1} ± {ase:.1} | {st:.1} ± {stse:.1} | {b:.1} ± {bse:.1} | {}/{} | {:.0} | {:.0} |",
+            "| {} | {:.0} | {:.0} | {} | {a:.1} ± {ase:.1} | {st:.1} ± {stse:.1} | {b:.1} ± {bse:.1} | {}/{} | {:.0} | {:.0} |",
+            if p.bed.is_empty() { "-" } else { &p.bed },
             p.platform_um,
             p.runs[0].params.outlet_um,
             p.gamma,
