@@ -243,7 +243,7 @@ fn read_csv(path: &Path) -> Vec<FunnelResult> {
                 ..FunnelParams::default()
             };
             params.contact.surface_energy_ratio = num(2);
-            let r = FunnelResult {
+            FunnelResult {
                 params,
                 angle_deg: num(4),
                 flanks_deg: Vec::new(),
@@ -260,8 +260,7 @@ fn read_csv(path: &Path) -> Vec<FunnelResult> {
                 steps: 0,
                 simulated_s: 0.0,
                 wall_time_s: num(10),
-            };
-            r
+            }
         })
         .collect()
 }
