@@ -8,7 +8,9 @@
 //!
 //! `powder_blind_matrix` prints the table of docs/discrepancy.md
 //! (`POWDER_REALISATIONS=N` sets the machine realisations per case, 2 by
-//! default and in `.ci/run`).
+//! default and in `.ci/run`; to try another design, `POWDER_RANGES` the
+//! sieve ranges, the last held out, `POWDER_TESTS` the repose tests per
+//! range and `POWDER_SEEDS` the workflow's DEM seeds per grid value).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -31,6 +33,26 @@ const ALL: [&str; 4] = ["45-106", "25-63", "15-45", "20-63"];
 /// separates cohesion from rolling resistance is missing.
 const TWO: [&str; 2] = ["45-106", "25-63"];
 
+/// The sieve ranges of the full cases: [`ALL`], or `POWDER_RANGES`
+/// (comma-separated, the last held out) to try another design.
+fn ranges() -> Vec<&'static str> {
+    match std::env::var("POWDER_RANGES") {
+        Ok(list) => list
+            .split(',')
+            .map(|r| &*Box::leak(r.trim().to_string().into_boxed_str()))
+            .collect(),
+        Err(_) => ALL.to_vec(),
+    }
+}
+
+/// A count from the environment, or `default`.
+fn env_count(name: &str, default: u64) -> u64 {
+    std::env::var(name)
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(default)
+}
+
 fn cache() -> PathBuf {
     Path::new(env!("CARGO_TARGET_TMPDIR")).join("dem-cache")
 }
@@ -40,10 +62,13 @@ fn truth(gamma: f64, rolling: f64, powders: &[&'static str], noise_deg: f64) -> 
         gamma,
         rolling,
         powders: powders.to_vec(),
-        replicates: 4,
+        replicates: env_count("POWDER_TESTS", 4) as usize,
         noise_deg,
         realisation: 1,
-        budget: BUDGET,
+        budget: DemBudget {
+            seeds: env_count("POWDER_SEEDS", BUDGET.seeds),
+            ..BUDGET
+        },
     }
 }
 
@@ -127,6 +152,7 @@ struct Case {
 /// noise levels, nothing hidden, the confusable pair without the fine
 /// powder, and both together.
 fn cases(realisations: u64) -> Vec<Case> {
+    let all = ranges();
     let mut out = Vec::new();
     for r in 1..=realisations {
         for noise in [1.0, 2.0] {
@@ -146,7 +172,7 @@ fn cases(realisations: u64) -> Vec<Case> {
                     &["rolling_resistance"][..],
                 ),
             ] {
-                let mut t = truth(g, mu, &ALL, noise);
+                let mut t = truth(g, mu, &all, noise);
                 t.realisation = r;
                 out.push(Case {
                     label: format!("{label}, noise {noise}°"),
@@ -157,7 +183,7 @@ fn cases(realisations: u64) -> Vec<Case> {
         }
         for k in 0..3 {
             for noise in [1.0, 2.0] {
-                let mut t = truth(0.0, 0.0, &ALL, noise);
+                let mut t = truth(0.0, 0.0, &all, noise);
                 t.realisation = 3 * (r - 1) + k + 1;
                 out.push(Case {
                     label: format!("nothing hidden, noise {noise}°"),
@@ -182,7 +208,7 @@ fn cases(realisations: u64) -> Vec<Case> {
                 expect: Expect::Ambiguous,
             });
         }
-        let mut t = truth(0.5, 0.1, &ALL, 1.0);
+        let mut t = truth(0.5, 0.1, &all, 1.0);
         t.realisation = r;
         out.push(Case {
             label: "cohesion (γ/γ0 0.5) + rolling_resistance (μ_r 0.1), noise 1°".into(),
@@ -311,10 +337,7 @@ fn consistent(k: usize, n: usize, rate: f64) -> bool {
 /// a larger γ explains those angles within the noise.
 #[test]
 fn powder_blind_matrix() {
-    let realisations: u64 = std::env::var("POWDER_REALISATIONS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2);
+    let realisations = env_count("POWDER_REALISATIONS", 2);
     let cases = cases(realisations);
     // The machine realisations first, two datasets at a time (the
     // workflow's own grids run on every core inside the first report).
@@ -400,7 +423,7 @@ fn powder_blind_matrix() {
         single.params
     );
     for (c, r) in cases.iter().zip(&reports) {
-        if c.truth.gamma == 1.0 && c.truth.rolling == 0.0 && c.truth.powders.len() == ALL.len() {
+        if c.truth.gamma == 1.0 && c.truth.rolling == 0.0 && c.truth.powders.len() == ranges().len() {
             assert_eq!(accepted(r), ["cohesion"], "{}: {r}", c.label);
             let (g, se) = param(r, "surface_energy_ratio").unwrap();
             assert!((g - 1.0).abs() < 0.3 && se > 0.0, "γ/γ0 {g} ± {se}");
