@@ -423,7 +423,8 @@ fn powder_blind_matrix() {
         single.params
     );
     for (c, r) in cases.iter().zip(&reports) {
-        if c.truth.gamma == 1.0 && c.truth.rolling == 0.0 && c.truth.powders.len() == ranges().len() {
+        if c.truth.gamma == 1.0 && c.truth.rolling == 0.0 && c.truth.powders.len() == ranges().len()
+        {
             assert_eq!(accepted(r), ["cohesion"], "{}: {r}", c.label);
             let (g, se) = param(r, "surface_energy_ratio").unwrap();
             assert!((g - 1.0).abs() < 0.3 && se > 0.0, "γ/γ0 {g} ± {se}");
