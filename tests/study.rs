@@ -449,7 +449,7 @@ fn bad_study_files_are_refused_before_anything_runs() {
 #[test]
 fn the_shipped_studies_are_valid() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/studies");
-    for (file, tasks) in [
+    let shipped = [
         ("layer-thickness-reduced.toml", 32),
         ("velocity-reduced.toml", 32),
         ("layer-thickness.toml", 140),
@@ -460,9 +460,19 @@ fn the_shipped_studies_are_valid() {
         ("window-convergence.toml", 18),
         ("window-convergence-free.toml", 18),
         ("layer-thickness-converged.toml", 48),
-    ] {
+        ("funnel-square-coarse-between.toml", 12),
+    ];
+    for (file, tasks) in shipped {
         let s = recoater::study::Study::load(&dir.join(file)).unwrap_or_else(|f| panic!("{f}"));
         assert_eq!(s.tasks().unwrap().len(), tasks, "{file}");
+    }
+    // Every study in the folder is in the list above.
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let name = entry.unwrap().file_name().into_string().unwrap();
+        assert!(
+            shipped.iter().any(|(f, _)| *f == name),
+            "config/studies/{name} is not checked here"
+        );
     }
 }
 
