@@ -10,7 +10,8 @@
 //! (`POWDER_REALISATIONS=N` sets the machine realisations per case, 2 by
 //! default and in `.ci/run`; to try another design, `POWDER_RANGES` the
 //! sieve ranges, the last held out, `POWDER_TESTS` the repose tests per
-//! range and `POWDER_SEEDS` the workflow's DEM seeds per grid value).
+//! range, `POWDER_SEEDS` the workflow's DEM seeds per grid value and
+//! `POWDER_ONLY` a text the cases' labels must contain).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -338,7 +339,11 @@ fn consistent(k: usize, n: usize, rate: f64) -> bool {
 #[test]
 fn powder_blind_matrix() {
     let realisations = env_count("POWDER_REALISATIONS", 2);
-    let cases = cases(realisations);
+    let mut cases = cases(realisations);
+    // `POWDER_ONLY=TEXT` keeps the cases whose label contains TEXT.
+    if let Ok(only) = std::env::var("POWDER_ONLY") {
+        cases.retain(|c| c.label.contains(&only));
+    }
     // The machine realisations first, two datasets at a time (the
     // workflow's own grids run on every core inside the first report).
     let next = std::sync::atomic::AtomicUsize::new(0);
