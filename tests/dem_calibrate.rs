@@ -137,29 +137,12 @@ surface_energy = [0.25, 0.5]
         .iter()
         .zip(&singles)
         .map(|(g, run)| {
+            // The study's fixed values and its point, as flags.
+            let flags = "dem funnel --powder medium --platform-um 600 --outlet-um 240 \
+                         --width-um 150 --lift-velocity-mm-s 20 --relax-ms 5 --seed 1";
             Command::new(env!("CARGO_BIN_EXE_recoater"))
-                .args([
-                    "dem",
-                    "funnel",
-                    "--powder",
-                    "medium",
-                    "--platform-um",
-                    "600",
-                    "--outlet-um",
-                    "240",
-                    "--width-um",
-                    "150",
-                    "--lift-velocity-mm-s",
-                    "20",
-                    "--relax-ms",
-                    "5",
-                    "--surface-energy",
-                    g,
-                    "--seed",
-                    "1",
-                    "--out",
-                    run.to_str().unwrap(),
-                ])
+                .args(flags.split_whitespace())
+                .args(["--surface-energy", g, "--out", run.to_str().unwrap()])
                 .stdout(std::process::Stdio::piped())
                 .stderr(std::process::Stdio::piped())
                 .spawn()
