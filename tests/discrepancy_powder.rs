@@ -12,6 +12,8 @@
 //! sieve ranges, the last held out, `POWDER_TESTS` the repose tests per
 //! range, `POWDER_SEEDS` the workflow's DEM seeds per grid value and
 //! `POWDER_ONLY` a text the cases' labels must contain).
+//! `both_effects_are_found_with_the_coarsest_fraction_held_out` (ignored:
+//! run by hand) runs the larger design that separates both effects.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -34,15 +36,46 @@ const ALL: [&str; 4] = ["45-106", "25-63", "15-45", "20-63"];
 /// separates cohesion from rolling resistance is missing.
 const TWO: [&str; 2] = ["45-106", "25-63"];
 
-/// The sieve ranges of the full cases: [`ALL`], or `POWDER_RANGES`
-/// (comma-separated, the last held out) to try another design.
-fn ranges() -> Vec<&'static str> {
-    match std::env::var("POWDER_RANGES") {
-        Ok(list) => list
-            .split(',')
-            .map(|r| &*Box::leak(r.trim().to_string().into_boxed_str()))
-            .collect(),
-        Err(_) => ALL.to_vec(),
+/// A matrix's design: the sieve ranges of the full cases (the last third
+/// held out), the repose tests per range and the workflow's DEM seeds per
+/// grid value.
+#[derive(Clone)]
+struct Design {
+    ranges: Vec<&'static str>,
+    tests: usize,
+    seeds: u64,
+}
+
+impl Design {
+    /// The CI matrix ([`ALL`], 4 tests, [`BUDGET`]'s seeds), or another
+    /// design from `POWDER_RANGES` (comma-separated), `POWDER_TESTS` and
+    /// `POWDER_SEEDS`.
+    fn from_env() -> Self {
+        let ranges = match std::env::var("POWDER_RANGES") {
+            Ok(list) => list
+                .split(',')
+                .map(|r| &*Box::leak(r.trim().to_string().into_boxed_str()))
+                .collect(),
+            Err(_) => ALL.to_vec(),
+        };
+        Design {
+            ranges,
+            tests: env_count("POWDER_TESTS", 4) as usize,
+            seeds: env_count("POWDER_SEEDS", BUDGET.seeds),
+        }
+    }
+
+    /// The design that separates both effects (docs/discrepancy.md): six
+    /// sieve ranges, 75–150 µm fitted beside the four of [`ALL`] and the
+    /// coarsest, 106–212 µm, held out with 20–63 µm, where the two
+    /// explanations differ most; 16 tests per range (the thesis's count)
+    /// and 8 seeds.
+    fn coarsest_held_out() -> Self {
+        Design {
+            ranges: vec!["45-106", "25-63", "15-45", "75-150", "20-63", "106-212"],
+            tests: 16,
+            seeds: 8,
+        }
     }
 }
 
@@ -58,16 +91,22 @@ fn cache() -> PathBuf {
     Path::new(env!("CARGO_TARGET_TMPDIR")).join("dem-cache")
 }
 
-fn truth(gamma: f64, rolling: f64, powders: &[&'static str], noise_deg: f64) -> PowderTruth {
+fn truth(
+    d: &Design,
+    gamma: f64,
+    rolling: f64,
+    powders: &[&'static str],
+    noise_deg: f64,
+) -> PowderTruth {
     PowderTruth {
         gamma,
         rolling,
         powders: powders.to_vec(),
-        replicates: env_count("POWDER_TESTS", 4) as usize,
+        replicates: d.tests,
         noise_deg,
         realisation: 1,
         budget: DemBudget {
-            seeds: env_count("POWDER_SEEDS", BUDGET.seeds),
+            seeds: d.seeds,
             ..BUDGET
         },
     }
@@ -152,8 +191,8 @@ struct Case {
 /// The matrix: each effect alone at a small and a large magnitude at two
 /// noise levels, nothing hidden, the confusable pair without the fine
 /// powder, and both together.
-fn cases(realisations: u64) -> Vec<Case> {
-    let all = ranges();
+fn cases(d: &Design, realisations: u64) -> Vec<Case> {
+    let all = &d.ranges;
     let mut out = Vec::new();
     for r in 1..=realisations {
         for noise in [1.0, 2.0] {
@@ -173,7 +212,7 @@ fn cases(realisations: u64) -> Vec<Case> {
                     &["rolling_resistance"][..],
                 ),
             ] {
-                let mut t = truth(g, mu, &all, noise);
+                let mut t = truth(d, g, mu, all, noise);
                 t.realisation = r;
                 out.push(Case {
                     label: format!("{label}, noise {noise}°"),
@@ -184,7 +223,7 @@ fn cases(realisations: u64) -> Vec<Case> {
         }
         for k in 0..3 {
             for noise in [1.0, 2.0] {
-                let mut t = truth(0.0, 0.0, &all, noise);
+                let mut t = truth(d, 0.0, 0.0, all, noise);
                 t.realisation = 3 * (r - 1) + k + 1;
                 out.push(Case {
                     label: format!("nothing hidden, noise {noise}°"),
@@ -201,7 +240,7 @@ fn cases(realisations: u64) -> Vec<Case> {
                 0.1,
             ),
         ] {
-            let mut t = truth(g, mu, &TWO, 1.0);
+            let mut t = truth(d, g, mu, &TWO, 1.0);
             t.realisation = r;
             out.push(Case {
                 label: label.into(),
@@ -209,7 +248,7 @@ fn cases(realisations: u64) -> Vec<Case> {
                 expect: Expect::Ambiguous,
             });
         }
-        let mut t = truth(0.5, 0.1, &all, 1.0);
+        let mut t = truth(d, 0.5, 0.1, all, 1.0);
         t.realisation = r;
         out.push(Case {
             label: "cohesion (γ/γ0 0.5) + rolling_resistance (μ_r 0.1), noise 1°".into(),
@@ -333,16 +372,64 @@ fn consistent(k: usize, n: usize, rate: f64) -> bool {
 /// those datasets (the rest `none`: see docs/discrepancy.md); no confident
 /// wrong answer anywhere; every accepted effect cuts the held-out gap by
 /// ≥ 30 %; cohesion at γ0 is named at both noise levels with γ/γ0 within
-/// 30 % of 1. Not asserted, because not met with angles of repose alone
-/// (docs/discrepancy.md): both effects hidden together — cohesion alone at
-/// a larger γ explains those angles within the noise.
+/// 30 % of 1. Not asserted here: both effects hidden together, which this
+/// design does not separate (cohesion alone at a larger γ explains its
+/// angles within the noise; docs/discrepancy.md).
+/// [`both_effects_are_found_with_the_coarsest_fraction_held_out`] checks
+/// them on the design that does.
 #[test]
 fn powder_blind_matrix() {
-    let realisations = env_count("POWDER_REALISATIONS", 2);
-    let mut cases = cases(realisations);
-    // `POWDER_ONLY=TEXT` keeps the cases whose label contains TEXT.
-    if let Ok(only) = std::env::var("POWDER_ONLY") {
-        cases.retain(|c| c.label.contains(&only));
+    let d = Design::from_env();
+    let only = std::env::var("POWDER_ONLY").ok();
+    let m = matrix(&d, env_count("POWDER_REALISATIONS", 2), only.as_deref());
+    check(&d, &m);
+}
+
+/// Both effects hidden together, on the design that separates them
+/// ([`Design::coarsest_held_out`]): the checks of [`powder_blind_matrix`]
+/// on its cases, and both effects named, with no wrong one, in a share of
+/// the both-effects datasets consistent with ≥ 90 % — those of the matrix
+/// and those of eight more machine realisations.
+#[test]
+#[ignore = "about 40 minutes on 2 cores from an empty DEM cache; run by hand (docs/discrepancy.md)"]
+fn both_effects_are_found_with_the_coarsest_fraction_held_out() {
+    let d = Design::coarsest_held_out();
+    let m = matrix(&d, 2, None);
+    check(&d, &m);
+    let more = matrix(&d, 10, Some("+ rolling"));
+    let mut both = Row::default();
+    for mm in [&m, &more] {
+        for (c, r) in mm.cases.iter().zip(&mm.reports) {
+            if c.label.contains("+ rolling") {
+                both.add(c, r);
+            }
+        }
+    }
+    both.print("**both effects, all datasets**");
+    assert_eq!(both.wrong, 0, "both effects: a confident wrong answer");
+    assert!(
+        both.n >= 12 && consistent(both.correct, both.n, 0.9),
+        "both effects: {}/{} correct",
+        both.correct,
+        both.n
+    );
+}
+
+/// A matrix's cases and their reports, with its rows.
+struct Matrix {
+    cases: Vec<Case>,
+    reports: Vec<Value>,
+    rows: Vec<(String, Row)>,
+    single: Row,
+}
+
+/// Runs the matrix of `d` with `realisations` machine realisations per
+/// case (only the cases whose label contains `only`, if given) and prints
+/// its table.
+fn matrix(d: &Design, realisations: u64, only: Option<&str>) -> Matrix {
+    let mut cases = cases(d, realisations);
+    if let Some(only) = only {
+        cases.retain(|c| c.label.contains(only));
     }
     // The machine realisations first, two datasets at a time (the
     // workflow's own grids run on every core inside the first report).
@@ -386,7 +473,23 @@ fn powder_blind_matrix() {
         row.print(label);
     }
     single.print("**all single effects**");
-    for (label, row) in &rows {
+    Matrix {
+        cases,
+        reports,
+        rows,
+        single,
+    }
+}
+
+/// The checks of [`powder_blind_matrix`] on a matrix of design `d`.
+fn check(d: &Design, m: &Matrix) {
+    let Matrix {
+        cases,
+        reports,
+        rows,
+        single,
+    } = m;
+    for (label, row) in rows {
         assert_eq!(row.wrong, 0, "{label}: a confident wrong answer");
         assert!(
             row.reductions.iter().all(|&x| x >= 0.3),
@@ -410,7 +513,7 @@ fn powder_blind_matrix() {
             );
         }
     }
-    for (c, r) in cases.iter().zip(&reports) {
+    for (c, r) in cases.iter().zip(reports) {
         if c.label.contains("only") || c.label.starts_with("nothing") {
             assert_ne!(r["verdict"], "accepted", "{}: {r}", c.label);
         }
@@ -427,8 +530,8 @@ fn powder_blind_matrix() {
         single.covered,
         single.params
     );
-    for (c, r) in cases.iter().zip(&reports) {
-        if c.truth.gamma == 1.0 && c.truth.rolling == 0.0 && c.truth.powders.len() == ranges().len()
+    for (c, r) in cases.iter().zip(reports) {
+        if c.truth.gamma == 1.0 && c.truth.rolling == 0.0 && c.truth.powders.len() == d.ranges.len()
         {
             assert_eq!(accepted(r), ["cohesion"], "{}: {r}", c.label);
             let (g, se) = param(r, "surface_energy_ratio").unwrap();
@@ -445,7 +548,13 @@ fn worked_example() {
     let dir = Path::new(&std::env::var("DISCREPANCY_EXAMPLES").expect("DISCREPANCY_EXAMPLES"))
         .join("powder");
     let data = dir.join("data");
-    synthesize(&data, &truth(1.0, 0.0, &ALL, 2.0), 1, Some(&cache())).unwrap();
+    synthesize(
+        &data,
+        &truth(&Design::from_env(), 1.0, 0.0, &ALL, 2.0),
+        1,
+        Some(&cache()),
+    )
+    .unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_recoater"))
         .arg("discrepancy")
         .arg(&data)
