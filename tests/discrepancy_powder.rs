@@ -391,7 +391,7 @@ fn powder_blind_matrix() {
 /// the both-effects datasets consistent with ≥ 90 % — those of the matrix
 /// and those of eight more machine realisations.
 #[test]
-#[ignore = "about 40 minutes on 2 cores from an empty DEM cache; run by hand (docs/discrepancy.md)"]
+#[ignore = "about 45 minutes on 2 cores from an empty DEM cache; run by hand (docs/discrepancy.md)"]
 fn both_effects_are_found_with_the_coarsest_fraction_held_out() {
     let d = Design::coarsest_held_out();
     let m = matrix(&d, 2, None);
