@@ -39,7 +39,6 @@ const TWO: [&str; 2] = ["45-106", "25-63"];
 /// A matrix's design: the sieve ranges of the full cases (the last third
 /// held out), the repose tests per range and the workflow's DEM seeds per
 /// grid value.
-#[derive(Clone)]
 struct Design {
     ranges: Vec<&'static str>,
     tests: usize,
@@ -388,8 +387,9 @@ fn powder_blind_matrix() {
 /// Both effects hidden together, on the design that separates them
 /// ([`Design::coarsest_held_out`]): the checks of [`powder_blind_matrix`]
 /// on its cases, and both effects named, with no wrong one, in a share of
-/// the both-effects datasets consistent with ≥ 90 % — those of the matrix
-/// and those of eight more machine realisations.
+/// the both-effects datasets consistent with ≥ 90 % — the matrix's two and
+/// ten more (realisations 1–10; the first two share the matrix's heaps,
+/// with other noise).
 #[test]
 #[ignore = "about 45 minutes on 2 cores from an empty DEM cache; run by hand (docs/discrepancy.md)"]
 fn both_effects_are_found_with_the_coarsest_fraction_held_out() {
