@@ -15,6 +15,7 @@
 //! `both_effects_are_found_with_the_coarsest_fraction_held_out` (ignored:
 //! run by hand) runs the larger design that separates both effects.
 
+use std::ops::RangeInclusive;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -26,6 +27,7 @@ use serde_json::Value;
 const BUDGET: DemBudget = DemBudget {
     scale: 0.4,
     seeds: 2,
+    joint_first_seed: 1,
 };
 
 /// The coarse and medium powders and a 25–63 µm cut fitted, a 20–63 µm
@@ -190,10 +192,11 @@ struct Case {
 /// The matrix: each effect alone at a small and a large magnitude at two
 /// noise levels, nothing hidden, the confusable pair without the fine
 /// powder, and both together.
-fn cases(d: &Design, realisations: u64) -> Vec<Case> {
+fn cases(d: &Design, realisations: RangeInclusive<u64>) -> Vec<Case> {
     let all = &d.ranges;
-    let mut out = Vec::new();
-    for r in 1..=realisations {
+    let mut all_cases = Vec::new();
+    for r in realisations {
+        let mut out = Vec::new();
         for noise in [1.0, 2.0] {
             for (label, g, mu, expect) in [
                 ("cohesion small (γ/γ0 0.5)", 0.5, 0.0, &["cohesion"][..]),
@@ -254,8 +257,15 @@ fn cases(d: &Design, realisations: u64) -> Vec<Case> {
             truth: t,
             expect: Expect::Accepted(&["cohesion", "rolling_resistance"]),
         });
+        // Each realisation draws its own joint grid too: the both-effects
+        // fit rests on it alone, so its coverage over the realisations is
+        // measured over independent grids, not conditional on one.
+        for c in &mut out {
+            c.truth.budget.joint_first_seed = 1 + d.seeds * (r - 1);
+        }
+        all_cases.extend(out);
     }
-    out
+    all_cases
 }
 
 #[derive(Default)]
@@ -380,23 +390,23 @@ fn consistent(k: usize, n: usize, rate: f64) -> bool {
 fn powder_blind_matrix() {
     let d = Design::from_env();
     let only = std::env::var("POWDER_ONLY").ok();
-    let m = matrix(&d, env_count("POWDER_REALISATIONS", 2), only.as_deref());
+    let m = matrix(&d, 1..=env_count("POWDER_REALISATIONS", 2), only.as_deref());
     check(&d, &m);
 }
 
 /// Both effects hidden together, on the design that separates them
 /// ([`Design::coarsest_held_out`]): the checks of [`powder_blind_matrix`]
 /// on its cases, and both effects named, with no wrong one, in a share of
-/// the both-effects datasets consistent with ≥ 90 % — the matrix's two and
-/// ten more (realisations 1–10; the first two share the matrix's heaps,
-/// with other noise).
+/// the both-effects datasets consistent with ≥ 90 %, and their truth
+/// inside the 95 % intervals as often — the matrix's two and ten more
+/// (realisations 3–12), each with heaps and a joint grid of its own.
 #[test]
 #[ignore = "about 45 minutes on 2 cores from an empty DEM cache; run by hand (docs/discrepancy.md)"]
 fn both_effects_are_found_with_the_coarsest_fraction_held_out() {
     let d = Design::coarsest_held_out();
-    let m = matrix(&d, 2, None);
+    let m = matrix(&d, 1..=2, None);
     check(&d, &m);
-    let more = matrix(&d, 10, Some("+ rolling"));
+    let more = matrix(&d, 3..=12, Some("+ rolling"));
     let mut both = Row::default();
     for mm in [&m, &more] {
         for (c, r) in mm.cases.iter().zip(&mm.reports) {
@@ -413,6 +423,12 @@ fn both_effects_are_found_with_the_coarsest_fraction_held_out() {
         both.correct,
         both.n
     );
+    assert!(
+        consistent(both.covered, both.params, 0.9),
+        "both effects: truth covered in {}/{}",
+        both.covered,
+        both.params
+    );
 }
 
 /// A matrix's cases and their reports, with its rows.
@@ -426,7 +442,7 @@ struct Matrix {
 /// Runs the matrix of `d` with `realisations` machine realisations per
 /// case (only the cases whose label contains `only`, if given) and prints
 /// its table.
-fn matrix(d: &Design, realisations: u64, only: Option<&str>) -> Matrix {
+fn matrix(d: &Design, realisations: RangeInclusive<u64>, only: Option<&str>) -> Matrix {
     let mut cases = cases(d, realisations);
     if let Some(only) = only {
         cases.retain(|c| c.label.contains(only));
@@ -578,6 +594,7 @@ fn a_powder_run_shows_its_dem_runs_on_the_cli_and_the_live_stream() {
     let tiny = DemBudget {
         scale: 0.15,
         seeds: 1,
+        joint_first_seed: 1,
     };
     let t = PowderTruth {
         gamma: 0.0,

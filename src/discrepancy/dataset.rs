@@ -89,9 +89,9 @@ fn json_err(file: &Path, line: u64, col: u64, message: impl Into<String>) -> Fil
 ///
 /// # Errors
 /// [`FileError`] naming dataset.json (line and column) or the run file: a
-/// missing or unparsable dataset.json, an unknown kind, `powder` (not
-/// supported yet), no runs, fewer than two runs (one must be held out), a
-/// missing run file.
+/// missing or unparsable dataset.json, an unknown kind, a powder dataset
+/// with other than one run or a DEM budget out of range, fewer than two
+/// runs of another kind (one must be held out), a missing run file.
 pub fn load_dataset(dir: &Path) -> Result<Dataset, FileError> {
     let file = dir.join("dataset.json");
     let text = std::fs::read_to_string(&file)
@@ -117,14 +117,18 @@ pub fn load_dataset(dir: &Path) -> Result<Dataset, FileError> {
         ));
     }
     if let Some(b) = &d.dem
-        && !(b.scale.is_finite() && b.scale > 0.0 && b.scale <= 4.0 && (1..=16).contains(&b.seeds))
+        && !(b.scale.is_finite()
+            && b.scale > 0.0
+            && b.scale <= 4.0
+            && (1..=16).contains(&b.seeds)
+            && (1..=1_000_000).contains(&b.joint_first_seed))
     {
         let (l, c) = locate(&text, "\"dem\"");
         return Err(json_err(
             &file,
             l,
             c,
-            "dem: `scale` must be in (0, 4] and `seeds` in 1..=16",
+            "dem: `scale` must be in (0, 4], `seeds` in 1..=16 and `joint_first_seed` in 1..=1000000",
         ));
     }
     if d.kind != Kind::Powder && d.runs.len() < 2 {
@@ -174,5 +178,36 @@ mod tests {
             locate("{\n  \"kind\": \"powder\"\n}", "\"powder\""),
             (2, 11)
         );
+    }
+
+    /// A powder dataset's DEM budget out of range is refused by name, the
+    /// joint grid's first seed included (a huge one would overflow the
+    /// seeds after it); in range, it is read as given.
+    #[test]
+    fn a_dem_budget_out_of_range_is_refused_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("observations.csv"), "").unwrap();
+        let write = |dem: &str| {
+            let text = format!(
+                r#"{{"kind": "powder", "runs": [{{"file": "observations.csv"}}], "dem": {dem}}}"#
+            );
+            std::fs::write(dir.path().join("dataset.json"), text).unwrap();
+            load_dataset(dir.path())
+        };
+        for bad in [
+            r#"{"scale": 0}"#,
+            r#"{"seeds": 17}"#,
+            r#"{"joint_first_seed": 0}"#,
+            r#"{"joint_first_seed": 18446744073709551615}"#,
+        ] {
+            let e = write(bad).expect_err(bad).to_string();
+            assert!(
+                e.contains("dataset.json") && e.contains("joint_first_seed"),
+                "{bad}: {e}"
+            );
+        }
+        let d = write(r#"{"seeds": 8, "joint_first_seed": 9}"#).unwrap();
+        let b = d.dem;
+        assert_eq!((b.seeds, b.joint_first_seed, b.scale), (8, 9, 1.0));
     }
 }

@@ -20,8 +20,10 @@ pub const GAMMA_GRID: [f64; 5] = [0.25, 0.5, 1.0, 2.0, 4.0];
 pub const ROLLING_GRID: [f64; 5] = [0.025, 0.05, 0.1, 0.2, 0.4];
 /// Surface energies of the joint grid: the DEM run at both effects
 /// together, for data in which both are missing (the two responses do not
-/// add: either alone already steepens the heap).
-pub const JOINT_GAMMA: [f64; 3] = [0.5, 1.0, 2.0];
+/// add: either alone already steepens the heap). It reaches below the
+/// cohesion grid's second node so that a mix at γ/γ0 0.5 is not fitted on
+/// the grid's edge, where its interval would be cut off.
+pub const JOINT_GAMMA: [f64; 4] = [0.25, 0.5, 1.0, 2.0];
 /// Rolling resistances of the joint grid.
 pub const JOINT_ROLLING: [f64; 3] = [0.05, 0.1, 0.2];
 
@@ -40,6 +42,12 @@ pub struct DemBudget {
     pub scale: f64,
     /// Seeds per parameter value and condition.
     pub seeds: u64,
+    /// First of the joint grid's seeds (`joint_first_seed` ..
+    /// `joint_first_seed + seeds − 1`; the other grids use 1 ..= `seeds`).
+    /// The fit of both effects together rests on the joint grid alone (the
+    /// base cancels from it), so another value gives that fit an
+    /// independent set of DEM realisations.
+    pub joint_first_seed: u64,
 }
 
 impl Default for DemBudget {
@@ -47,6 +55,7 @@ impl Default for DemBudget {
         Self {
             scale: 1.0,
             seeds: 2,
+            joint_first_seed: 1,
         }
     }
 }
@@ -214,11 +223,13 @@ pub(super) fn run_all(
 }
 
 /// The DEM at every condition — at the base, along both candidates' grids
-/// and on the joint grid — with the seeds 1..=`budget.seeds`.
+/// with the seeds 1..=`budget.seeds`, and on the joint grid with as many
+/// from `budget.joint_first_seed`.
 pub(super) struct DemRuns<'c> {
     conds: &'c [Condition],
     budget: &'c DemBudget,
     seeds: Vec<u64>,
+    joint_seeds: Vec<u64>,
     cache: Cache,
 }
 
@@ -230,10 +241,13 @@ impl<'c> DemRuns<'c> {
         progress: &(dyn Fn(&Progress) + Sync),
     ) -> Self {
         let cache = Cache::new(std::env::var_os("RECOATER_DEM_CACHE").map(PathBuf::from));
-        let seeds: Vec<u64> = (1..=budget.seeds.max(1)).collect();
+        let n = budget.seeds.max(1);
+        let seeds: Vec<u64> = (1..=n).collect();
+        let first = budget.joint_first_seed.max(1);
+        let joint_seeds: Vec<u64> = (first..first + n).collect();
         let mut jobs = Vec::new();
         for c in 0..conds.len() {
-            for &s in &seeds {
+            for (&s, &sj) in seeds.iter().zip(&joint_seeds) {
                 jobs.push((c, 0.0, 0.0, s));
                 for &g in &GAMMA_GRID {
                     jobs.push((c, g, 0.0, s));
@@ -243,7 +257,7 @@ impl<'c> DemRuns<'c> {
                 }
                 for &g in &JOINT_GAMMA {
                     for &r in &JOINT_ROLLING {
-                        jobs.push((c, g, r, s));
+                        jobs.push((c, g, r, sj));
                     }
                 }
             }
@@ -253,6 +267,7 @@ impl<'c> DemRuns<'c> {
             conds,
             budget,
             seeds,
+            joint_seeds,
             cache,
         }
     }
@@ -266,8 +281,13 @@ impl<'c> DemRuns<'c> {
     /// the seeds, and the variance of a measurement about that mean
     /// (`replicated`: whether the metric's noise comes from replicates).
     pub(super) fn mean(&self, c: usize, g: f64, r: f64, m: Metric, replicated: bool) -> (f64, f64) {
-        let v: Vec<f64> = self
-            .seeds
+        // Both parameters set: a node of the joint grid, with its own seeds.
+        let seeds = if g > 0.0 && r > 0.0 {
+            &self.joint_seeds
+        } else {
+            &self.seeds
+        };
+        let v: Vec<f64> = seeds
             .iter()
             .map(|&s| {
                 self.cache

@@ -87,7 +87,11 @@ pub fn synthesize(
     let d = serde_json::json!({
         "kind": "powder",
         "runs": [{"file": "observations.csv", "protocol": format!("lifted-column angle of repose, {} runs per powder", t.replicates)}],
-        "dem": {"scale": t.budget.scale, "seeds": t.budget.seeds},
+        "dem": {
+            "scale": t.budget.scale,
+            "seeds": t.budget.seeds,
+            "joint_first_seed": t.budget.joint_first_seed,
+        },
     });
     std::fs::write(
         dir.join("dataset.json"),
