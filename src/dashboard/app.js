@@ -384,6 +384,8 @@ function connectStream() {
         refreshPrint();
       }
     }
+    // Layers this client was too slow for: the print's own record has them.
+    else if (msg.type === "layers_missed" && !$("#tab-prints").hidden) refreshPrint();
   };
   ws.onclose = () => {
     if (stream !== ws) return;
@@ -541,7 +543,9 @@ async function plotRun(id) {
 
 // ---------------------------------------------------------------- prints
 
-const prints = { id: null, layers: [], pending: false };
+/** Final states: nothing more will change in such a print. */
+const PRINT_FINAL = ["completed", "cancelled", "failed", "interrupted", "stopped"];
+const prints = { id: null, layers: [], pending: false, loads: 0, poll: null };
 
 async function loadPrints() {
   const { prints: list } = await api("GET", "/prints");
@@ -554,15 +558,18 @@ async function loadPrints() {
   }
 }
 
+/**
+ * Loads print `id` and its layers and shows them. Loads can overlap (the
+ * live stream asks for one while another is still reading): only the
+ * newest one started is shown, so an older answer never replaces a newer
+ * one, and the state shown is always that of the layers shown. A print
+ * still running is reloaded every 2 s while its tab is open, in case a
+ * notice of a layer or of the print's end did not come.
+ */
 async function selectPrint(id) {
   prints.id = id;
+  const load = ++prints.loads;
   const p = await api("GET", `/prints/${id}`);
-  $("#p-state").textContent = p.state;
-  $("#p-state").dataset.state = p.state;
-  $("#p-layers").textContent = `${p.next_layer} of ${p.layers}`;
-  const opt = $(`#print-select option[value="${id}"]`);
-  if (opt) opt.textContent = `print ${p.id} · ${p.state} · ${p.next_layer}/${p.layers}`;
-  $("#p-message").textContent = p.message || "—";
   // The newest 2000 layers at most, a page of 1000 at a time.
   const layers = [];
   let from = Math.max(0, p.runs.length - 2000);
@@ -571,19 +578,38 @@ async function selectPrint(id) {
     layers.push(...page.layers);
     from = page.next_from;
   }
+  if (load !== prints.loads) return;
+  clearTimeout(prints.poll);
+  prints.poll = PRINT_FINAL.includes(p.state) ? null : setTimeout(() => {
+    if (!$("#tab-prints").hidden && prints.id === id) refreshPrint();
+  }, 2000);
+  $("#p-state").textContent = p.state;
+  $("#p-state").dataset.state = p.state;
+  $("#p-layers").textContent = `${p.next_layer} of ${p.layers}`;
+  const opt = $(`#print-select option[value="${id}"]`);
+  if (opt) opt.textContent = `print ${p.id} · ${p.state} · ${p.next_layer}/${p.layers}`;
+  $("#p-message").textContent = p.message || "—";
   prints.layers = layers;
   renderLayerTable();
   drawPlateMap();
   drawLayerImage();
 }
 
-/** Reloads the selected print at most every 300 ms (layers come in fast at high time scales). */
+/**
+ * Reloads the selected print at most every 300 ms (layers come in fast at
+ * high time scales); a reload that fails (the daemon busy or away) is
+ * tried again a second later while the tab is open.
+ */
 function refreshPrint() {
   if (prints.pending || prints.id === null) return;
   prints.pending = true;
   setTimeout(() => {
     prints.pending = false;
-    selectPrint(prints.id).catch(() => {});
+    selectPrint(prints.id).catch(() => {
+      setTimeout(() => {
+        if (!$("#tab-prints").hidden) refreshPrint();
+      }, 1000);
+    });
   }, 300);
 }
 

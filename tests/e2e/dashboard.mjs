@@ -172,8 +172,17 @@ try {
   });
   await page.click("button[data-tab=prints]");
   await page.waitForFunction(() => document.querySelector("#p-state").dataset.state === "completed", null, { timeout: 120000 });
-  await page.waitForFunction(() => Number(document.querySelector("#layer-image").dataset.rows) === 7);
-  await page.waitForFunction(() => Number(document.querySelector("#plate-map").dataset.events) >= 3);
+  try {
+    await page.waitForFunction(() => Number(document.querySelector("#layer-image").dataset.rows) === 7);
+    await page.waitForFunction(() => Number(document.querySelector("#plate-map").dataset.events) >= 3);
+  } catch (e) {
+    const shown = await page.evaluate(() => ({
+      rows: document.querySelector("#layer-image").dataset.rows,
+      events: document.querySelector("#plate-map").dataset.events,
+      layers: document.querySelectorAll("#layers-table tbody tr").length,
+    }));
+    throw new Error(`${e.message}; the page shows ${JSON.stringify(shown)}`);
+  }
   seen.printLayers = await page.$$eval("#layers-table tbody tr", (rows) => rows.map((r) => r.dataset.verdict));
   if (seen.printLayers[6] !== "short_feed") throw new Error(`layer 6 is ${seen.printLayers[6]}`);
   if (!seen.printLayers.includes("growing_contact")) throw new Error(`no growing contact in ${seen.printLayers}`);
