@@ -401,7 +401,7 @@ fn powder_blind_matrix() {
 /// inside the 95 % intervals as often — the matrix's two and ten more
 /// (realisations 3–12), each with heaps and a joint grid of its own.
 #[test]
-#[ignore = "about 45 minutes on 2 cores from an empty DEM cache; run by hand (docs/discrepancy.md)"]
+#[ignore = "about 2 hours on 2 cores from an empty DEM cache; run by hand (docs/discrepancy.md)"]
 fn both_effects_are_found_with_the_coarsest_fraction_held_out() {
     let d = Design::coarsest_held_out();
     let m = matrix(&d, 1..=2, None);
