@@ -320,7 +320,11 @@ impl ContactModel {
     /// stiffness dF/dδ there, for reduced radius `r_star_m`.
     #[inline]
     pub fn elastic(&self, delta_m: f64, r_star_m: f64) -> (f64, f64) {
-        self.elastic_with(self.spring_prefactor(r_star_m), delta_m)
+        self.elastic_with(
+            self.spring_prefactor(r_star_m),
+            delta_m,
+            &self.overlap_roots(delta_m),
+        )
     }
 
     /// The overlap-independent factor of the elastic force: linear, the
@@ -335,12 +339,28 @@ impl ContactModel {
 
     /// Elastic force and tangent stiffness from the spring prefactor.
     #[inline(always)]
-    fn elastic_with(&self, k: f64, delta_m: f64) -> (f64, f64) {
+    fn elastic_with(&self, k: f64, delta_m: f64, roots: &OverlapRoots) -> (f64, f64) {
         match self.law {
             NormalLaw::LinearSpring => (k * delta_m, k),
             NormalLaw::Hertz => {
-                let s = delta_m.sqrt();
+                let s = roots.sqrt;
                 (k * delta_m * s, 1.5 * k * s)
+            }
+        }
+    }
+
+    /// The roots of the overlap `delta_m` (> 0) that this model's normal law
+    /// needs: δ^{1/2} and δ^{1/4} for Hertz, none for the linear spring.
+    #[inline(always)]
+    pub fn overlap_roots(&self, delta_m: f64) -> OverlapRoots {
+        match self.law {
+            NormalLaw::LinearSpring => OverlapRoots::default(),
+            NormalLaw::Hertz => {
+                let sqrt = delta_m.sqrt();
+                OverlapRoots {
+                    sqrt,
+                    fourth: sqrt.sqrt(),
+                }
             }
         }
     }
@@ -369,10 +389,10 @@ impl ContactModel {
     /// Normal damping coefficient, N·s/m, at overlap `delta_m` (Hertz: the
     /// prefactor times δ^{1/4}).
     #[inline(always)]
-    fn damper_with(&self, c0: f64, delta_m: f64) -> f64 {
+    fn damper_with(&self, c0: f64, roots: &OverlapRoots) -> f64 {
         match self.law {
             NormalLaw::LinearSpring => c0,
-            NormalLaw::Hertz => c0 * delta_m.sqrt().sqrt(),
+            NormalLaw::Hertz => c0 * roots.fourth,
         }
     }
 
@@ -421,6 +441,30 @@ impl ContactModel {
         hist: &mut [f64; 6],
         dt: f64,
     ) -> ContactForce {
+        let roots = if c.overlap_m > 0.0 {
+            self.overlap_roots(c.overlap_m)
+        } else {
+            OverlapRoots::default()
+        };
+        self.interact_rooted(inter, pc, c, &roots, hist, dt)
+    }
+
+    /// [`ContactModel::interact`] with the overlap's roots already taken
+    /// ([`ContactModel::overlap_roots`] of `c.overlap_m`, used only when
+    /// it is positive). The pair loop takes the roots of all of a
+    /// particle's contacts first: the square roots are the slowest
+    /// operations of a contact, and taken together they overlap in the
+    /// processor instead of each waiting for the one before.
+    #[inline(always)]
+    pub fn interact_rooted(
+        &self,
+        inter: &Interaction,
+        pc: &PairConsts,
+        c: &ContactState,
+        roots: &OverlapRoots,
+        hist: &mut [f64; 6],
+        dt: f64,
+    ) -> ContactForce {
         let n = c.n;
         let delta = c.overlap_m;
         if delta <= 0.0 {
@@ -432,10 +476,10 @@ impl ContactModel {
                 rolling_torque: [0.0; 3],
             };
         }
-        let (fel, kn_tan) = self.elastic_with(pc.spring, delta);
+        let (fel, kn_tan) = self.elastic_with(pc.spring, delta, roots);
         let fpo = pc.pull_off_n;
         let vn = dot(c.v_rel, n);
-        let cn = self.damper_with(pc.damper, delta);
+        let cn = self.damper_with(pc.damper, roots);
         let fn_total = fel - cn * vn - fpo;
         // Adhesion loads the contact like an extra normal force: the
         // friction limits use the elastic force plus the pull-off force.
@@ -509,6 +553,16 @@ pub struct PairConsts {
     pub damper: f64,
     /// Pull-off force 4πγR*, N.
     pub pull_off_n: f64,
+}
+
+/// Roots of a positive overlap that a normal law needs (see
+/// [`ContactModel::overlap_roots`]); zero where the law needs none.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct OverlapRoots {
+    /// δ^{1/2}.
+    pub sqrt: f64,
+    /// δ^{1/4}.
+    pub fourth: f64,
 }
 
 /// Kinematics of one interaction, as seen from particle *i*.

@@ -214,16 +214,11 @@ impl NeighborList {
         })
     }
 
-    /// Squared displacement of particle i since the last build.
+    /// The positions of the last build, by particle (shorter than the
+    /// particle arrays when particles were added since).
     #[inline]
-    pub(crate) fn displacement2(&self, domain: &Domain, i: usize, p: [f64; 3]) -> f64 {
-        match self.ref_pos.get(i) {
-            Some(r) => {
-                let d = domain.delta(p, *r);
-                d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-            }
-            None => f64::INFINITY,
-        }
+    pub(crate) fn reference_positions(&self) -> &[[f64; 3]] {
+        &self.ref_pos
     }
 
     /// The cell grid for a build and the active particles binned into it

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::contact::{
-    ContactModel, ContactState, Interaction, PairConsts, add, cross, dot, scale, sub,
+    ContactModel, ContactState, Interaction, OverlapRoots, PairConsts, add, cross, dot, scale, sub,
 };
 use super::geometry::Wall;
 use super::neighbors::{Domain, NeighborList};
@@ -903,27 +903,48 @@ impl Simulation {
             .zip(self.chunk_disp2.iter_mut())
             .enumerate()
             .collect();
+        let images = domain.images();
+        let ref_pos = nlist.reference_positions();
         let f = |item: &mut DriftChunk<'_>| {
             let (c, ((((((p, v), w), vp), wp), acc), d2)) = item;
             let lo = *c * cl;
+            let len = p.len();
+            let hi = lo + len;
             if finish {
                 add_spills(spills, *c, lo, acc);
             }
+            // A particle added since the last build has no reference
+            // position: the list must be rebuilt.
+            if ref_pos.len() < hi {
+                **d2 = f64::INFINITY;
+            }
+            // Every array cut to the chunk's length, so that the loop
+            // below indexes them without bounds checks.
+            let (v, w, vp, wp, acc) = (
+                &mut v[..len],
+                &mut w[..len],
+                &mut vp[..len],
+                &mut wp[..len],
+                &acc[..len],
+            );
+            let refs = &ref_pos[lo.min(ref_pos.len())..hi.min(ref_pos.len())];
+            let (active, fixed) = (&active[lo..hi], &fixed[lo..hi]);
+            let (ext, inv_mass, inv_inertia) =
+                (&ext[lo..hi], &inv_mass[lo..hi], &inv_inertia[lo..hi]);
             let mut worst = 0.0f64;
-            for k in 0..p.len() {
-                let i = lo + k;
-                if !active[i] {
+            for k in 0..len {
+                if !active[k] {
                     continue;
                 }
-                if fixed[i] {
+                if fixed[k] {
                     p[k] = add(p[k], scale(v[k], dt));
                     vp[k] = v[k];
                     wp[k] = w[k];
                 } else {
                     let kick = Kick {
-                        ext: ext[i],
-                        inv_mass: inv_mass[i],
-                        inv_inertia: inv_inertia[i],
+                        ext: ext[k],
+                        inv_mass: inv_mass[k],
+                        inv_inertia: inv_inertia[k],
                         g,
                         dt,
                     };
@@ -941,7 +962,10 @@ impl Simulation {
                     wp[k] = add(wh, scale(al, 0.5 * dt));
                 }
                 domain.wrap(&mut p[k]);
-                worst = worst.max(nlist.displacement2(&domain, i, p[k]));
+                if let Some(r) = refs.get(k) {
+                    let d = images.delta(p[k], *r);
+                    worst = worst.max(dot(d, d));
+                }
             }
             **d2 = d2.max(worst);
         };
@@ -1040,6 +1064,9 @@ impl Simulation {
             w.acc.iter_mut().for_each(|a| *a = Accum::default());
             // Separations and squared distances of up to 64 listed partners.
             let mut seps = [[0.0f64; 4]; 64];
+            // Of those in reach: distance, its inverse, and the overlap's
+            // roots.
+            let mut geo = [[0.0f64; 4]; 64];
             for i in lo..hi {
                 if !active[i] {
                     continue;
@@ -1048,38 +1075,64 @@ impl Simulation {
                 let mut fi = [0.0; 3];
                 let mut ti = [0.0; 3];
                 let (r0, r1) = (offsets[i] as usize, offsets[i + 1] as usize);
-                for k0 in (r0..r1).step_by(64) {
+                // The row's partners, reaches, constants and histories, in
+                // blocks of up to 64.
+                let mut k0 = r0;
+                while k0 < r1 {
                     let m = (r1 - k0).min(64);
+                    let k1 = k0 + m;
+                    let row = &neighbors[k0..k1];
+                    let row_consts = &consts[k0..k1];
+                    let row_hist = &mut w.hist[k0 - base..k1 - base];
                     // Whether a listed pair is in reach is a coin toss to
                     // the branch predictor, so the test is a bit mask taken
                     // without a branch; the pairs in reach are then
                     // visited bit by bit, in list order.
                     let mut reach = 0u64;
-                    for (t, sep) in seps[..m].iter_mut().enumerate() {
-                        let k = k0 + t;
-                        let d = images.delta(pi, pos[neighbors[k] as usize]);
+                    for (t, ((sep, &j), &r2)) in
+                        seps.iter_mut().zip(row).zip(&reach2[k0..k1]).enumerate()
+                    {
+                        let d = images.delta(pi, pos[j as usize]);
                         let dist2 = dot(d, d);
                         *sep = [d[0], d[1], d[2], dist2];
-                        reach |= u64::from(dist2 < reach2[k]) << t;
+                        reach |= u64::from(dist2 < r2) << t;
                     }
+                    k0 = k1;
                     let all = u64::MAX >> (64 - m);
                     let mut apart = !reach & all;
                     while apart != 0 {
-                        w.hist[k0 + apart.trailing_zeros() as usize - base] = [0.0; 6];
+                        row_hist[apart.trailing_zeros() as usize] = [0.0; 6];
                         apart &= apart - 1;
+                    }
+                    // The distances and roots of every pair in reach first:
+                    // their square roots and divisions then overlap in the
+                    // processor instead of each contact below waiting for
+                    // its own.
+                    let mut bits = reach;
+                    while bits != 0 {
+                        let t = bits.trailing_zeros() as usize;
+                        bits &= bits - 1;
+                        let rj = radius[row[t] as usize];
+                        let dist = seps[t][3].sqrt();
+                        let overlap = ri + rj - dist;
+                        let r = if overlap > 0.0 {
+                            model.overlap_roots(overlap)
+                        } else {
+                            OverlapRoots::default()
+                        };
+                        geo[t] = [dist, 1.0 / dist, r.sqrt, r.fourth];
                     }
                     while reach != 0 {
                         let t = reach.trailing_zeros() as usize;
                         reach &= reach - 1;
-                        let k = k0 + t;
-                        let j = neighbors[k] as usize;
-                        let h = &mut w.hist[k - base];
-                        let [dx, dy, dz, dist2] = seps[t];
+                        let j = row[t] as usize;
+                        let h = &mut row_hist[t];
+                        let [dx, dy, dz, _] = seps[t];
                         let d = [dx, dy, dz];
-                        let pc = &consts[k];
+                        let pc = &row_consts[t];
                         let rj = radius[j];
-                        let dist = dist2.sqrt();
-                        let nrm = scale(d, 1.0 / dist);
+                        let [dist, inv_dist, sqrt, fourth] = geo[t];
+                        let nrm = scale(d, inv_dist);
                         let (vj, wj) = (vpred[j], wpred[j]);
                         let spin = add(scale(wi, ri), scale(wj, rj));
                         let v_rel = sub(sub(vi, vj), cross(spin, nrm));
@@ -1089,20 +1142,22 @@ impl Simulation {
                             v_rel,
                             omega_rel: sub(wi, wj),
                         };
-                        let cf = model.interact(&model.particle, pc, &st, h, dt);
+                        let roots = OverlapRoots { sqrt, fourth };
+                        let cf = model.interact_rooted(&model.particle, pc, &st, &roots, h, dt);
                         fi = add(fi, cf.force);
                         ti = add(ti, sub(cf.rolling_torque, scale(cf.lever, ri)));
-                        let fj = scale(cf.force, -1.0);
-                        let tj = sub(scale(cf.lever, -rj), cf.rolling_torque);
+                        // The partner's share: −F, and −R_j (n × F_t) minus
+                        // the rolling torque (a − b is a + (−b), exactly).
+                        let tj = add(scale(cf.lever, rj), cf.rolling_torque);
                         if j < hi {
                             let a = &mut w.acc[j - lo];
-                            a.f = add(a.f, fj);
-                            a.t = add(a.t, tj);
+                            a.f = sub(a.f, cf.force);
+                            a.t = sub(a.t, tj);
                         } else {
                             w.spill[j / cl].push(Spill {
                                 j: j as u32,
-                                f: fj,
-                                t: tj,
+                                f: scale(cf.force, -1.0),
+                                t: scale(tj, -1.0),
                             });
                         }
                     }
