@@ -349,12 +349,14 @@ impl ContactModel {
         }
     }
 
-    /// The roots of the overlap `delta_m` (> 0) that this model's normal law
-    /// needs: δ^{1/2} and δ^{1/4} for Hertz, none for the linear spring.
+    /// The roots of the overlap `delta_m` that this model's normal law
+    /// needs: δ^{1/2} and δ^{1/4} for Hertz, none for the linear spring;
+    /// zero when the surfaces do not touch (δ ≤ 0).
     #[inline(always)]
     pub fn overlap_roots(&self, delta_m: f64) -> OverlapRoots {
         match self.law {
             NormalLaw::LinearSpring => OverlapRoots::default(),
+            NormalLaw::Hertz if delta_m <= 0.0 => OverlapRoots::default(),
             NormalLaw::Hertz => {
                 let sqrt = delta_m.sqrt();
                 OverlapRoots {
@@ -441,20 +443,15 @@ impl ContactModel {
         hist: &mut [f64; 6],
         dt: f64,
     ) -> ContactForce {
-        let roots = if c.overlap_m > 0.0 {
-            self.overlap_roots(c.overlap_m)
-        } else {
-            OverlapRoots::default()
-        };
-        self.interact_rooted(inter, pc, c, &roots, hist, dt)
+        self.interact_rooted(inter, pc, c, &self.overlap_roots(c.overlap_m), hist, dt)
     }
 
     /// [`ContactModel::interact`] with the overlap's roots already taken
-    /// ([`ContactModel::overlap_roots`] of `c.overlap_m`, used only when
-    /// it is positive). The pair loop takes the roots of all of a
-    /// particle's contacts first: the square roots are the slowest
-    /// operations of a contact, and taken together they overlap in the
-    /// processor instead of each waiting for the one before.
+    /// ([`ContactModel::overlap_roots`] of `c.overlap_m`). The pair loop
+    /// takes the roots of all of a particle's contacts first: the square
+    /// roots are the slowest operations of a contact, and taken together
+    /// they overlap in the processor instead of each waiting for the one
+    /// before.
     #[inline(always)]
     pub fn interact_rooted(
         &self,

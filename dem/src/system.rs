@@ -1064,8 +1064,8 @@ impl Simulation {
             w.acc.iter_mut().for_each(|a| *a = Accum::default());
             // Separations and squared distances of up to 64 listed partners.
             let mut seps = [[0.0f64; 4]; 64];
-            // Of those in reach: distance, its inverse, and the overlap's
-            // roots.
+            // Of those in reach: the overlap, the inverse distance and the
+            // overlap's roots.
             let mut geo = [[0.0f64; 4]; 64];
             for i in lo..hi {
                 if !active[i] {
@@ -1112,15 +1112,10 @@ impl Simulation {
                     while bits != 0 {
                         let t = bits.trailing_zeros() as usize;
                         bits &= bits - 1;
-                        let rj = radius[row[t] as usize];
                         let dist = seps[t][3].sqrt();
-                        let overlap = ri + rj - dist;
-                        let r = if overlap > 0.0 {
-                            model.overlap_roots(overlap)
-                        } else {
-                            OverlapRoots::default()
-                        };
-                        geo[t] = [dist, 1.0 / dist, r.sqrt, r.fourth];
+                        let overlap = ri + radius[row[t] as usize] - dist;
+                        let r = model.overlap_roots(overlap);
+                        geo[t] = [overlap, 1.0 / dist, r.sqrt, r.fourth];
                     }
                     while reach != 0 {
                         let t = reach.trailing_zeros() as usize;
@@ -1131,14 +1126,14 @@ impl Simulation {
                         let d = [dx, dy, dz];
                         let pc = &row_consts[t];
                         let rj = radius[j];
-                        let [dist, inv_dist, sqrt, fourth] = geo[t];
+                        let [overlap, inv_dist, sqrt, fourth] = geo[t];
                         let nrm = scale(d, inv_dist);
                         let (vj, wj) = (vpred[j], wpred[j]);
                         let spin = add(scale(wi, ri), scale(wj, rj));
                         let v_rel = sub(sub(vi, vj), cross(spin, nrm));
                         let st = ContactState {
                             n: nrm,
-                            overlap_m: ri + rj - dist,
+                            overlap_m: overlap,
                             v_rel,
                             omega_rel: sub(wi, wj),
                         };
