@@ -250,6 +250,7 @@ fn read_csv(path: &Path) -> Vec<FunnelResult> {
                 base_angle_deg: num(5),
                 steepest_deg: steepest.and_then(|i| f[i].parse().ok()).unwrap_or(f64::NAN),
                 steepest_flanks_deg: Vec::new(),
+                steepest_at: Vec::new(),
                 height_um: num(6),
                 complete: f[cols[7]] == "true",
                 settled: true,

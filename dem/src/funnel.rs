@@ -188,6 +188,12 @@ pub struct FunnelResult {
     pub steepest_deg: f64,
     /// Each flank's steepest slope, degrees, in the order of `flanks_deg`.
     pub steepest_flanks_deg: Vec<f64>,
+    /// Where each flank's steepest slope sits, in the order of
+    /// `flanks_deg`: the distance of its window's centre from the
+    /// platform's centre as a fraction of half the platform (1 is the
+    /// edge; NaN where the flank has no window).
+    #[serde(default)]
+    pub steepest_at: Vec<f64>,
     /// Heap height, µm.
     pub height_um: f64,
     /// Whether powder ran off both edges before the funnel ran out of
@@ -228,6 +234,9 @@ pub struct FunnelReport<'a> {
     pub steepest_deg: f64,
     /// Each flank's steepest slope, degrees.
     pub steepest_flanks_deg: &'a [f64],
+    /// Where each flank's steepest slope sits, fraction of half the
+    /// platform from its centre.
+    pub steepest_at: &'a [f64],
     /// Heap height, µm.
     pub height_um: f64,
     /// Whether powder ran off both edges.
@@ -258,6 +267,7 @@ impl<'a> From<&'a FunnelResult> for FunnelReport<'a> {
             base_angle_deg: r.base_angle_deg,
             steepest_deg: r.steepest_deg,
             steepest_flanks_deg: &r.steepest_flanks_deg,
+            steepest_at: &r.steepest_at,
             height_um: r.height_um,
             complete: r.complete,
             settled: r.settled,
@@ -560,13 +570,16 @@ pub fn run_funnel(
     }
     let mut flanks = Vec::new();
     let mut steepest = Vec::new();
+    let mut steepest_at = Vec::new();
     let mut base = Vec::new();
     let window = (0.125 * l).max(4.0 * dmax);
     for v in &views {
         let (_, left, right) = metrics::heap_angle_deg(v, -0.5 * l, 0.5 * l, dmax);
         flanks.extend([left, right]);
-        let (_, left, right) = metrics::steepest_flank_deg(v, -0.5 * l, 0.5 * l, dmax, window);
-        steepest.extend([left, right]);
+        for run in metrics::steepest_flanks(v, -0.5 * l, 0.5 * l, dmax, window) {
+            steepest.push(run.map_or(f64::NAN, |r| r.angle_deg));
+            steepest_at.push(run.map_or(f64::NAN, |r| r.x_m.abs() / (0.5 * l)));
+        }
         base.push(metrics::fixed_base_angle_deg(v, l, dmax));
     }
     let mean_finite = |v: &[f64]| {
@@ -586,6 +599,7 @@ pub fn run_funnel(
         base_angle_deg: base.iter().sum::<f64>() / base.len() as f64,
         steepest_deg: mean_finite(&steepest),
         steepest_flanks_deg: steepest,
+        steepest_at,
         height_um: height * 1e6,
         complete,
         settled,

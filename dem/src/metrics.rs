@@ -259,26 +259,36 @@ pub fn heap_angle_deg(
     both_flanks(fit(&inside[..=ipk]), fit(&inside[ipk..]))
 }
 
-/// The steepest slope of each flank of a heap's side view, degrees, as
-/// the thesis measured its heaps (5.5.2: the angle from the platform to
-/// the steepest slope of each side, both sides averaged): a least-squares
-/// line through every run of the flank `window_m` wide (at least four
-/// profile points), the steepest kept. The flanks are split at the peak
+/// One flank's steepest run of a heap's side view (see
+/// [`steepest_flanks`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SteepestRun {
+    /// Slope of its least-squares line from the horizontal, degrees.
+    pub angle_deg: f64,
+    /// Where it sits: the mean x of its points, m.
+    pub x_m: f64,
+}
+
+/// The steepest run of each flank of a heap's side view, as the thesis
+/// measured its heaps (5.5.2: the angle from the platform to the steepest
+/// slope of each side): a least-squares line through every run of the
+/// flank `window_m` wide (at least four profile points, spanning at least
+/// half the window), the steepest kept. The flanks are split at the peak
 /// and start `edge_m` inside the platform edges; the window keeps single
-/// particles from reading as slopes. Returns (mean, left, right); a flank
-/// with no window is NaN and the mean is then the other flank's.
-pub fn steepest_flank_deg(
+/// particles from reading as slopes. Returns (left, right); a flank with
+/// no such run is `None`.
+pub fn steepest_flanks(
     profile: &[(f64, f64)],
     x_min: f64,
     x_max: f64,
     edge_m: f64,
     window_m: f64,
-) -> (f64, f64, f64) {
+) -> [Option<SteepestRun>; 2] {
     let Some((inside, ipk)) = inside_and_peak(profile, x_min, x_max, edge_m) else {
-        return (f64::NAN, f64::NAN, f64::NAN);
+        return [None, None];
     };
-    let steepest = |pts: &[(f64, f64)]| -> f64 {
-        let mut best = f64::NAN;
+    let steepest = |pts: &[(f64, f64)]| -> Option<SteepestRun> {
+        let mut best: Option<SteepestRun> = None;
         let mut hi = 0;
         for lo in 0..pts.len() {
             while hi < pts.len() && pts[hi].0 - pts[lo].0 <= window_m {
@@ -289,13 +299,29 @@ pub fn steepest_flank_deg(
                 continue;
             }
             let a = line_angle_deg(w);
-            if a.is_finite() && (best.is_nan() || a > best) {
-                best = a;
+            if a.is_finite() && best.is_none_or(|b| a > b.angle_deg) {
+                let x_m = w.iter().map(|p| p.0).sum::<f64>() / w.len() as f64;
+                best = Some(SteepestRun { angle_deg: a, x_m });
             }
         }
         best
     };
-    both_flanks(steepest(&inside[..=ipk]), steepest(&inside[ipk..]))
+    [steepest(&inside[..=ipk]), steepest(&inside[ipk..])]
+}
+
+/// The steepest slope of each flank, degrees ([`steepest_flanks`]'s
+/// angles). Returns (mean, left, right); a flank with no window is NaN and
+/// the mean is then the other flank's.
+pub fn steepest_flank_deg(
+    profile: &[(f64, f64)],
+    x_min: f64,
+    x_max: f64,
+    edge_m: f64,
+    window_m: f64,
+) -> (f64, f64, f64) {
+    let [left, right] = steepest_flanks(profile, x_min, x_max, edge_m, window_m);
+    let deg = |r: Option<SteepestRun>| r.map_or(f64::NAN, |r| r.angle_deg);
+    both_flanks(deg(left), deg(right))
 }
 
 #[cfg(test)]
@@ -334,6 +360,11 @@ mod tests {
         let (mean, left, right) = steepest_flank_deg(&profile, -1e-3, 1e-3, 20e-6, 200e-6);
         for a in [mean, left, right] {
             assert!((a - 40.0).abs() < 1.0, "{a}");
+        }
+        // And it sits on the 40° foot (|x| 0.5–1 mm), not at the top.
+        for run in steepest_flanks(&profile, -1e-3, 1e-3, 20e-6, 200e-6) {
+            let x = run.expect("both flanks have a window").x_m.abs();
+            assert!(x > 0.55e-3 && x < 0.95e-3, "{x}");
         }
         let (fit, _, _) = heap_angle_deg(&profile, -1e-3, 1e-3, 20e-6);
         assert!(fit > 22.0 && fit < 38.0, "{fit}");

@@ -44,9 +44,10 @@ fn run(surface_energy: f64, seed: u64, square: bool) -> FunnelResult {
     };
     let r = run_funnel(&s.params().expect("valid settings"), |_| {}).expect("runs");
     eprintln!(
-        "γ/γ0 {surface_energy}, seed {seed}: flank line {:.1}°, steepest {:.1}°, fixed-base {:.1}°, {} of {} particles on the platform, complete {}, settled {} after {:.1} ms, {:.0} s",
+        "γ/γ0 {surface_energy}, seed {seed}: flank line {:.1}°, steepest {:.1}° (at {:.2?} of the half-platform), fixed-base {:.1}°, {} of {} particles on the platform, complete {}, settled {} after {:.1} ms, {:.0} s",
         r.angle_deg,
         r.steepest_deg,
+        r.steepest_at,
         r.base_angle_deg,
         r.particles_on_platform,
         r.particles,
@@ -140,4 +141,22 @@ fn coarse_powder_3d_heap_meets_the_thesis_angle() {
             "3-D heap's {name} {a:.1}° against the thesis's 33 ± 5°"
         );
     }
+    // That measure reads the heap's foot, where it rounds over the
+    // platform's edge (docs/dem.md, "Where the steepest slope sits"): seed
+    // 1's four windows are centred at 0.53, 0.81, 0.74 and 0.79 of the
+    // half-platform from the centre (mean 0.72; a window against the
+    // edge band is centred at up to 0.85, one under the outlet at 0.4 or
+    // less). Asserted: all inside the platform and their mean beyond 0.6.
+    assert_eq!(r.steepest_at.len(), 4, "one position per flank");
+    assert!(
+        r.steepest_at.iter().all(|&a| a > 0.0 && a < 0.9),
+        "steepest windows at {:?}",
+        r.steepest_at
+    );
+    let at = r.steepest_at.iter().sum::<f64>() / 4.0;
+    assert!(
+        at > 0.6,
+        "steepest windows at {:?}, mean {at:.2}: not at the heap's foot",
+        r.steepest_at
+    );
 }
