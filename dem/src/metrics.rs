@@ -309,21 +309,6 @@ pub fn steepest_flanks(
     [steepest(&inside[..=ipk]), steepest(&inside[ipk..])]
 }
 
-/// The steepest slope of each flank, degrees ([`steepest_flanks`]'s
-/// angles). Returns (mean, left, right); a flank with no window is NaN and
-/// the mean is then the other flank's.
-pub fn steepest_flank_deg(
-    profile: &[(f64, f64)],
-    x_min: f64,
-    x_max: f64,
-    edge_m: f64,
-    window_m: f64,
-) -> (f64, f64, f64) {
-    let [left, right] = steepest_flanks(profile, x_min, x_max, edge_m, window_m);
-    let deg = |r: Option<SteepestRun>| r.map_or(f64::NAN, |r| r.angle_deg);
-    both_flanks(deg(left), deg(right))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -357,19 +342,22 @@ mod tests {
                 (x, h(x) + bump)
             })
             .collect();
-        let (mean, left, right) = steepest_flank_deg(&profile, -1e-3, 1e-3, 20e-6, 200e-6);
-        for a in [mean, left, right] {
-            assert!((a - 40.0).abs() < 1.0, "{a}");
-        }
-        // And it sits on the 40° foot (|x| 0.5–1 mm), not at the top.
+        // Both flanks read 40°, and sit on the 40° foot (|x| 0.5–1 mm),
+        // not at the top.
         for run in steepest_flanks(&profile, -1e-3, 1e-3, 20e-6, 200e-6) {
-            let x = run.expect("both flanks have a window").x_m.abs();
+            let run = run.expect("both flanks have a window");
+            assert!((run.angle_deg - 40.0).abs() < 1.0, "{}", run.angle_deg);
+            let x = run.x_m.abs();
             assert!(x > 0.55e-3 && x < 0.95e-3, "{x}");
         }
         let (fit, _, _) = heap_angle_deg(&profile, -1e-3, 1e-3, 20e-6);
         assert!(fit > 22.0 && fit < 38.0, "{fit}");
         // With a window narrower than a tooth the teeth read as slopes.
-        let (narrow, _, _) = steepest_flank_deg(&profile, -1e-3, 1e-3, 20e-6, 16e-6);
+        let narrow = steepest_flanks(&profile, -1e-3, 1e-3, 20e-6, 16e-6)
+            .map(|r| r.expect("both flanks have a window").angle_deg)
+            .iter()
+            .sum::<f64>()
+            / 2.0;
         assert!(narrow > 43.0, "{narrow}");
     }
 

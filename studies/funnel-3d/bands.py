@@ -5,7 +5,8 @@ Reads the `profile.csv` (x_um,height_um) and `metrics.json` that
 `recoater dem funnel --out DIR` writes, and prints for each flank the
 least-squares slope of the silhouette (degrees from the horizontal) in
 bands a tenth of the platform wide, from the edge inwards, the
-silhouette's height at the outer end of the edge band, and where the
+silhouette's highest point in the last d_max before the edge band's
+outer end ("height at the edge"), and where the
 flank's steepest slope sits (`steepest_at`: its window's centre from the
 platform's centre, fraction of half the platform). The edge band starts
 one largest diameter inside the edge, as the heap's own measures do.
