@@ -8,10 +8,10 @@ use serde::{Deserialize, Serialize};
 use crate::scenario::ParamError;
 
 /// A sieve-range name that is neither one of the thesis's powders nor a
-/// `MIN-MAX` range in µm.
+/// `MIN-MAX` or `MIN-MAX/MEAN` range in µm.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error(
-    "{0:?}: not a sieve range; use MIN-MAX in µm (0 ≤ MIN < MAX ≤ 500), e.g. 0-25, 15-45, 45-106, or fine, medium, coarse"
+    "{0:?}: not a sieve range; use MIN-MAX or MIN-MAX/MEAN in µm (0 ≤ MIN < MEAN < MAX ≤ 500; MEAN defaults to the middle), e.g. 0-25, 15-45, 45-106, 32-95/72, or fine, medium, coarse"
 )]
 pub struct SieveError(pub String);
 
@@ -85,8 +85,12 @@ impl SizeSpec {
     }
 
     /// A sieve range by name: one of the thesis's three (with its measured
-    /// mean, see [`SizeSpec::by_name`]) or any other `MIN-MAX` in µm, whose
-    /// mean is then taken as the middle of the range.
+    /// mean, see [`SizeSpec::by_name`]), or any other `MIN-MAX` in µm,
+    /// whose mean is then the middle of the range, or `MIN-MAX/MEAN` with
+    /// its volume-weighted mean given. The last names a thesis powder scaled
+    /// to another size with its shape kept: `31.76-95.29/72` is the medium
+    /// powder (15–45 µm, mean 34) scaled by 72/34 to the coarse powder's
+    /// mean.
     ///
     /// # Errors
     /// What is wrong with the name.
@@ -95,16 +99,24 @@ impl SizeSpec {
             return Ok(s);
         }
         let bad = || SieveError(name.to_string());
-        let (a, b) = name.trim().split_once('-').ok_or_else(bad)?;
-        let min: f64 = a.trim().parse().map_err(|_| bad())?;
-        let max: f64 = b.trim().parse().map_err(|_| bad())?;
-        if !(min.is_finite() && max.is_finite() && min >= 0.0 && min < max && max <= 500.0) {
+        let num = |t: &str| -> Result<f64, SieveError> {
+            let v: f64 = t.trim().parse().map_err(|_| bad())?;
+            if v.is_finite() { Ok(v) } else { Err(bad()) }
+        };
+        let (range, mean) = match name.trim().split_once('/') {
+            Some((range, mean)) => (range, Some(num(mean)?)),
+            None => (name.trim(), None),
+        };
+        let (a, b) = range.split_once('-').ok_or_else(bad)?;
+        let (min, max) = (num(a)?, num(b)?);
+        let mean = mean.unwrap_or(0.5 * (min + max));
+        if !(min >= 0.0 && min < mean && mean < max && max <= 500.0) {
             return Err(bad());
         }
         Ok(Self::Sieve {
             min_um: min,
             max_um: max,
-            mean_um: 0.5 * (min + max),
+            mean_um: mean,
         })
     }
 
@@ -305,7 +317,29 @@ mod tests {
                 mean_um: 41.5
             })
         );
-        for bad in ["45-15", "abc", "0-600", "20", "-5-10", "nan-3"] {
+        assert_eq!(
+            SizeSpec::parse_sieve("31.76-95.29/72"),
+            Ok(SizeSpec::Sieve {
+                min_um: 31.76,
+                max_um: 95.29,
+                mean_um: 72.0
+            })
+        );
+        for bad in [
+            "45-15",
+            "abc",
+            "0-600",
+            "20",
+            "-5-10",
+            "nan-3",
+            "15-45/45",
+            "15-45/10",
+            "15-45/",
+            "15-45/x",
+            "15-45/inf",
+            "15-45/30/31",
+            "/30",
+        ] {
             let e = SizeSpec::parse_sieve(bad).unwrap_err().to_string();
             assert!(
                 e.contains(bad.trim()) && e.contains("MIN-MAX"),

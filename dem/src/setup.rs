@@ -82,7 +82,8 @@ impl ScenarioKind {
 /// calibrated medium powder (15–45 µm, γ = γ0, μ = 0.5, μ_r = 0.1).
 #[derive(Debug, Clone, PartialEq)]
 pub struct PowderSettings {
-    /// Sieve range `MIN-MAX` in µm, or `fine`, `medium`, `coarse`.
+    /// Sieve range `MIN-MAX` or `MIN-MAX/MEAN` in µm, or `fine`, `medium`,
+    /// `coarse` (see [`crate::SizeSpec::parse_sieve`]).
     pub powder: String,
     /// Surface energy over γ0 (particles; walls too unless
     /// `wall_surface_energy` is given).

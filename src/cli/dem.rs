@@ -155,7 +155,7 @@ pub struct ImportArgs {
 pub struct PowderArgs {
     /// Sieve range `MIN-MAX` in µm: the thesis's `0-25` (fine, mean
     /// 14 µm), `15-45` (medium, mean 34 µm), `45-106` (coarse, mean 72 µm),
-    /// or any other (mean: the middle of the range).
+    /// or any other (mean: the middle of the range, or `MIN-MAX/MEAN`).
     #[arg(long, default_value = PowderSettings::DEFAULT_POWDER)]
     pub powder: String,
     /// Particle–particle and particle–wall surface energy over γ0 = 0.1 mJ/m².
@@ -728,7 +728,16 @@ mod tests {
                 mean_um: 15.0
             }
         );
-        for bad in ["20-10", "fine-ish"] {
+        // Or the mean given: the medium powder scaled to the coarse mean.
+        assert_eq!(
+            powder("31.76-95.29/72").unwrap(),
+            SizeSpec::Sieve {
+                min_um: 31.76,
+                max_um: 95.29,
+                mean_um: 72.0
+            }
+        );
+        for bad in ["20-10", "fine-ish", "15-45/45"] {
             let e = powder(bad).unwrap_err().to_string();
             assert!(e.contains("--powder") && e.contains(bad), "{e}");
         }
