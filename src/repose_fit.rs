@@ -365,8 +365,22 @@ fn read_runs(dir: &Path, metric: &str, groups: &mut Runs) -> Result<(), Calibrat
 /// in the measured file and a run's `45–106 µm` sieve pool together.
 fn powder_key(name: &str) -> String {
     match dem::SizeSpec::parse_sieve(name) {
-        Ok(dem::SizeSpec::Sieve { min_um, max_um, .. }) => format!("{min_um}-{max_um}"),
+        Ok(dem::SizeSpec::Sieve {
+            min_um,
+            max_um,
+            mean_um,
+        }) => sieve_key(min_um, max_um, mean_um),
         _ => name.trim().to_string(),
+    }
+}
+
+/// `MIN-MAX`, or `MIN-MAX/MEAN` when the mean is not the one `MIN-MAX`
+/// alone stands for, so that a range with another mean pools apart.
+fn sieve_key(min_um: f64, max_um: f64, mean_um: f64) -> String {
+    let range = format!("{min_um}-{max_um}");
+    match dem::SizeSpec::parse_sieve(&range) {
+        Ok(dem::SizeSpec::Sieve { mean_um: m, .. }) if m == mean_um => range,
+        _ => format!("{range}/{mean_um}"),
     }
 }
 
@@ -387,7 +401,12 @@ fn read_run(dir: &Path, metric: &str, groups: &mut Runs) -> Result<(), Calibrate
     let params = &run["params"];
     let powder: dem::SizeSpec = serde_json::from_value(params["powder"].clone())
         .map_err(|e| bad(format!("metrics.json: params.powder: {e}")))?;
-    let dem::SizeSpec::Sieve { min_um, max_um, .. } = powder else {
+    let dem::SizeSpec::Sieve {
+        min_um,
+        max_um,
+        mean_um,
+    } = powder
+    else {
         return Err(bad(
             "metrics.json: the run's powder is not a sieve range, which the measured file names"
                 .into(),
@@ -411,7 +430,7 @@ fn read_run(dir: &Path, metric: &str, groups: &mut Runs) -> Result<(), Calibrate
     }
     let e = groups
         .entry((
-            format!("{min_um}-{max_um}"),
+            sieve_key(min_um, max_um, mean_um),
             gamma.to_bits(),
             rolling.to_bits(),
         ))
@@ -931,6 +950,16 @@ mod tests {
             simulated_as: "15-45".into(),
             gamma_factor: factor,
         }
+    }
+
+    #[test]
+    fn a_sieve_range_pools_by_its_limits_and_mean() {
+        assert_eq!(powder_key("coarse"), "45-106");
+        assert_eq!(powder_key("45-106"), sieve_key(45.0, 106.0, 72.0));
+        assert_eq!(powder_key("20-40"), sieve_key(20.0, 40.0, 30.0));
+        // Another mean is another powder.
+        assert_eq!(powder_key("45-106/80"), "45-106/80");
+        assert_eq!(sieve_key(20.0, 40.0, 25.0), "20-40/25");
     }
 
     #[test]
