@@ -155,7 +155,8 @@ pub struct ImportArgs {
 pub struct PowderArgs {
     /// Sieve range `MIN-MAX` in µm: the thesis's `0-25` (fine, mean
     /// 14 µm), `15-45` (medium, mean 34 µm), `45-106` (coarse, mean 72 µm),
-    /// or any other (mean: the middle of the range, or `MIN-MAX/MEAN`).
+    /// any other (its mean the middle of the range), or `MIN-MAX/MEAN`
+    /// with the mean given.
     #[arg(long, default_value = PowderSettings::DEFAULT_POWDER)]
     pub powder: String,
     /// Particle–particle and particle–wall surface energy over γ0 = 0.1 mJ/m².
